@@ -1,0 +1,23 @@
+"""reshil_envs: dm_control composer UR5 insertion tasks, scripted experts and a simulated
+operator. Framework-free: imports mujoco, dm_control and numpy only.
+
+    >>> import reshil_envs
+    >>> env = reshil_envs.load("peg_in_hole_easy", seed=0)
+    >>> timestep = env.reset()
+"""
+
+from __future__ import annotations
+
+import os
+
+# Headless offscreen rendering; must be set before dm_control is imported (NOTES.md).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from .base import Environment, FailureReason, InsertionTask  # noqa: E402
+from .registry import load, task_names  # noqa: E402
+
+__all__ = [
+    "Environment", "EpisodeResult", "FailureReason", "InsertionTask", "OperatorSettings",
+    "SimulatedOperator", "evaluation_configs", "load", "make_expert", "run_episode",
+    "task_names",
+]

@@ -1,0 +1,5 @@
+"""reshil: human-in-the-loop residual reinforcement learning on TorchRL."""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
