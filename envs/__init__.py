@@ -14,6 +14,9 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from .base import Environment, FailureReason, InsertionTask  # noqa: E402
+from .evaluation import EpisodeResult, evaluation_configs, run_episode  # noqa: E402
+from .experts import make_expert  # noqa: E402
+from .operator import OperatorSettings, SimulatedOperator  # noqa: E402
 from .registry import load, task_names  # noqa: E402
 
 __all__ = [

@@ -180,8 +180,8 @@ class InsertionTask(composer.Task, abc.ABC):
         self.initial_config = config
         self._reset_episode_state()
         self._initialize_object(physics, config, random_state)
+        self.controller.reset()  # hold the new pose before forces are computed
         mujoco.mj_forward(physics.model.ptr, physics.data.ptr)
-        self.controller.reset()
         self._update_wrench(physics)
 
     def _reset_episode_state(self) -> None:

@@ -1,0 +1,196 @@
+"""A simulated operator that intervenes the way the paper's operators did.
+
+The paper's rule: take over "when the current motion is likely to cause failure, damage, or
+an unrecoverable departure from the intended task progression", and release "once the
+system has returned to a recoverable state". Here that rule is explicit and parametrised:
+
+- take over when any *danger* holds: the contact force approaches the jam threshold; the
+  peg is at insertion depth but misaligned and still heading in; the tool leaves the task
+  region; the task departs from its progression (``departure_m`` worse than the best it
+  reached since the last release); or it has made no progress for ``stall_steps`` steps. A person reacts late:
+  control changes hands ``reaction_delay_steps`` after the danger is first seen.
+- while in control, send the scripted expert's action with human-like noise and a gain
+  that varies from one intervention to the next.
+- release after at least ``min_hold_steps``, once no danger holds and the task is clearly
+  further along than it ever was before the intervention (its distance to completion at
+  most ``release_fraction`` of the best it had reached); an insertion the operator has
+  started is finished, not handed back mid-way.
+
+The operator sees the scene (privileged simulator state, as a person watching the robot)
+and the proposed action; it never reads the learner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from . import geometry
+from .experts import make_expert
+from .peg_in_hole import PegInHole
+
+
+@dataclasses.dataclass(frozen=True)
+class OperatorSettings:
+    """Thresholds of the intervention rule (units in the names)."""
+
+    force_warning_n: float = 25.0  # half the jam threshold: a person sees the part strain
+    near_height_m: float = 0.012  # tip this close above the entrance: "at insertion depth"
+    lateral_tol_m: float = 0.002  # misalignment a person accepts at insertion depth
+    angle_tol_deg: float = 3.0
+    region_radius_m: float = 0.06  # task region: tip within this of the hole axis ...
+    region_height_m: float = 0.11  # ... and at most this far above the entrance
+    departure_m: float = 0.015  # progress this much worse than its best since release
+    stall_steps: int = 10  # 1.4 s without progress
+    stall_progress_m: float = 0.005  # progress measure must shrink this much to count
+    release_fraction: float = 0.7  # release once progress is this fraction of its best so far
+    min_hold_steps: int = 3
+    reaction_delay_steps: tuple[int, int] = (1, 3)  # inclusive; 0.14-0.43 s at 7 Hz
+    action_noise: float = 0.05  # std of the noise on the normalised expert action (0.5 mm)
+    gain_range: tuple[float, float] = (0.7, 1.0)  # per intervention, scales the expert action
+
+    def __post_init__(self) -> None:
+        low, high = self.reaction_delay_steps
+        if not 0 <= low <= high:
+            raise ValueError(f"reaction_delay_steps must be 0 <= low <= high, got "
+                             f"{self.reaction_delay_steps}")
+        if self.stall_steps < 1 or self.min_hold_steps < 0:
+            raise ValueError(f"stall_steps must be >= 1 and min_hold_steps >= 0, got "
+                             f"{self.stall_steps} and {self.min_hold_steps}")
+        if not 0 < self.release_fraction <= 1:
+            raise ValueError(f"release_fraction must be in (0, 1], got {self.release_fraction}")
+        if not 0 < self.gain_range[0] <= self.gain_range[1] <= 1:
+            raise ValueError(f"gain_range must satisfy 0 < low <= high <= 1, got "
+                             f"{self.gain_range}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Assessment:
+    """What the operator sees in one step."""
+
+    progress: float  # a distance to completion (m); smaller is better
+    dangers: tuple[str, ...]  # names of the danger conditions that hold
+    committed: bool  # mid-way through a step a person would not hand back (an insertion)
+
+
+class PegMonitor:
+    """Progress and danger for peg-in-hole, from privileged state."""
+
+    ANGLE_TO_M = 0.05  # m per rad: weighs misalignment into the progress measure
+
+    def __init__(self, env, settings: OperatorSettings) -> None:
+        self._env = env
+        self._settings = settings
+
+    def assess(self, proposed_action: np.ndarray) -> Assessment:
+        task, physics, s = self._env.task, self._env.physics, self._settings
+        tip, peg_rot = task.peg_in_entrance_frame(physics)
+        lateral = float(np.linalg.norm(tip[:2]))
+        angle = float(np.linalg.norm(geometry.matrix_to_rotvec(peg_rot)))
+        depth = float(tip[2])  # > 0: inside the hole
+        force = float(np.linalg.norm(task.wrench[:3]))
+        misaligned = lateral > s.lateral_tol_m or angle > np.deg2rad(s.angle_tol_deg)
+        entrance_rot = task.entrance_pose(physics)[1]
+        heading_in = float(entrance_rot[:, 2] @ proposed_action[:3]) > 0.0
+        dangers = []
+        if force > s.force_warning_n:
+            dangers.append("force")
+        if misaligned and -depth < s.near_height_m and (heading_in or depth > 0):
+            dangers.append("misaligned")
+        if lateral > s.region_radius_m or -depth > s.region_height_m:
+            dangers.append("region")
+        progress = (lateral + max(task.settings.success_depth_m - depth, 0.0)
+                    + self.ANGLE_TO_M * angle)
+        return Assessment(progress=progress, dangers=tuple(dangers), committed=depth > 0.0)
+
+
+def make_monitor(env, settings: OperatorSettings):
+    if isinstance(env.task, PegInHole):
+        return PegMonitor(env, settings)
+    raise TypeError(f"no operator monitor for task {type(env.task).__name__}")
+
+
+class SimulatedOperator:
+    """Operator interface: ``operator(observation, proposed_action)`` returns the human
+    action (a 6-vector in [-1, 1]) while the operator is in control, else ``None``.
+
+    Args:
+      env: the environment the operator watches (privileged state).
+      settings: thresholds of the intervention rule.
+      seed: seeds the reaction delays, noise and gains.
+    """
+
+    def __init__(self, env, settings: OperatorSettings = OperatorSettings(), *,
+                 seed: int | None = None) -> None:
+        self.settings = settings
+        self._expert = make_expert(env)
+        self._monitor = make_monitor(env, settings)
+        self._random = np.random.RandomState(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forgets the previous episode; call at every episode start."""
+        self.in_control = False
+        self.reason = ""
+        self._pending_delay: int | None = None
+        self._pending_reason = ""
+        self._held_steps = 0
+        self._gain = 1.0
+        self._progress_history: list[float] = []
+        self._best_progress = np.inf
+        self._release_at = 0.0
+
+    def __call__(self, observation, proposed_action: np.ndarray) -> np.ndarray | None:
+        s = self.settings
+        assessment = self._monitor.assess(np.asarray(proposed_action, dtype=float))
+        self._best_progress = min(self._best_progress, assessment.progress)
+        if self.in_control:
+            self._held_steps += 1
+            if (self._held_steps >= s.min_hold_steps and not assessment.dangers
+                    and not assessment.committed and assessment.progress <= self._release_at):
+                self._release(assessment)
+                return None
+            return self._human_action()
+
+        self._progress_history.append(assessment.progress)
+        reason = ",".join(assessment.dangers) or self._departed() or self._stalled()
+        if self._pending_delay is None and reason:
+            self._pending_delay = int(self._random.randint(s.reaction_delay_steps[0],
+                                                           s.reaction_delay_steps[1] + 1))
+            self._pending_reason = reason
+        if self._pending_delay is not None:
+            if self._pending_delay == 0:
+                return self._take_over(assessment)
+            self._pending_delay -= 1
+        return None
+
+    def _departed(self) -> str:
+        history = self._progress_history
+        return "departing" if history[-1] > min(history) + self.settings.departure_m else ""
+
+    def _stalled(self) -> str:
+        history, s = self._progress_history, self.settings
+        if len(history) <= s.stall_steps:
+            return ""
+        window = history[-s.stall_steps - 1:]
+        return "stalled" if window[0] - min(window[1:]) < s.stall_progress_m else ""
+
+    def _take_over(self, assessment: Assessment) -> np.ndarray:
+        self.in_control = True
+        self.reason = self._pending_reason
+        self._pending_delay = None
+        self._held_steps = 0
+        self._gain = float(self._random.uniform(*self.settings.gain_range))
+        self._release_at = self.settings.release_fraction * self._best_progress
+        return self._human_action()
+
+    def _release(self, assessment: Assessment) -> None:
+        self.in_control = False
+        self.reason = ""
+        self._progress_history = [assessment.progress]
+
+    def _human_action(self) -> np.ndarray:
+        action = self._gain * self._expert()
+        action = action + self._random.normal(0.0, self.settings.action_noise, action.shape)
+        return np.clip(action, -1.0, 1.0)
