@@ -2,4 +2,8 @@
 
 from __future__ import annotations
 
+from reshil import gym_registration
+
 __version__ = "0.1.0"
+
+gym_registration.register()

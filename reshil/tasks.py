@@ -1,0 +1,232 @@
+"""Our simulated tasks (``reshil_envs``) as TorchRL and gymnasium environments.
+
+This is the only module of ``reshil`` that imports ``reshil_envs``: the method's components
+(transforms, buffers, loss, networks) never do, so they run unchanged on a real robot.
+
+    >>> from torchrl.envs.utils import check_env_specs
+    >>> from reshil.tasks import make_env
+    >>> env = make_env("peg_in_hole_easy", seed=0)
+    >>> check_env_specs(env)
+    >>> rollout = env.rollout(5)
+    >>> rollout["observation"].shape
+    torch.Size([5, 28])
+"""
+
+from __future__ import annotations
+
+import collections
+from typing import Callable, Literal
+
+import reshil_envs  # first: it sets MUJOCO_GL=egl, which must precede importing dm_control
+from reshil_envs.base import CONTROL_HZ, FailureReason
+
+import gymnasium  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from dm_control import composer  # noqa: E402
+from torchrl.data import Categorical, Unbounded  # noqa: E402
+from torchrl.envs import CatTensors, Compose, DoubleToFloat, TransformedEnv  # noqa: E402
+from torchrl.envs.libs.dm_control import DMControlWrapper  # noqa: E402
+
+OBSERVATION_KEY = "observation"
+INFO_KEYS = ("success", "failure_reason")  # written next to the observation, not inside it
+
+
+def task_names() -> list[str]:
+    return reshil_envs.task_names()
+
+
+def check_task_name(name: str) -> str:
+    if name not in reshil_envs.task_names():
+        raise ValueError(
+            f"unknown task {name!r}; registered tasks: {', '.join(reshil_envs.task_names())}")
+    return name
+
+
+def load(task: str, *, seed: int | None = None, **overrides) -> reshil_envs.Environment:
+    """The raw composer environment of ``task``."""
+    return reshil_envs.load(check_task_name(task), seed=seed, **overrides)
+
+
+def observation_keys(env: composer.Environment) -> list[str]:
+    """The observation entries that make up the flat policy observation, in order."""
+    return list(env.observation_spec().keys())
+
+
+class ComposerEnv(DMControlWrapper):
+    """``DMControlWrapper`` for ``composer.Environment``.
+
+    The stock wrapper accepts only ``dm_control.rl.control.Environment`` (a type check) and
+    seeds through ``env.task._random``, which composer tasks do not have; composer keeps
+    its generator on the environment. This subclass changes exactly those two things and
+    adds ``success`` and ``failure_reason`` (a ``reshil_envs.FailureReason`` code) to every
+    step.
+    """
+
+    def _check_kwargs(self, kwargs: dict) -> None:
+        env = kwargs.get("env")
+        if not isinstance(env, composer.Environment):
+            raise TypeError(f"env must be a dm_control composer.Environment, got {type(env)}")
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            return
+        self._env.random_state.seed(seed % 2**32)
+        self.reset()
+
+    def _make_specs(self, env) -> None:
+        super()._make_specs(env)
+        self.observation_spec["success"] = Categorical(
+            2, shape=(1,), dtype=torch.bool, device=self.device)
+        self.observation_spec["failure_reason"] = Unbounded(
+            shape=(1,), dtype=torch.int64, device=self.device)
+
+    def read_obs(self, observations) -> dict:
+        out = super().read_obs(observations)
+        task = self._env.task
+        out["success"] = torch.tensor([task.success], device=self.device)
+        out["failure_reason"] = torch.tensor([int(task.failure)], device=self.device)
+        return out
+
+
+def make_env(
+    task: str,
+    *,
+    seed: int | None = None,
+    device: str | torch.device = "cpu",
+    **overrides,
+) -> TransformedEnv:
+    """A TorchRL environment for ``task``: float32 observations concatenated into
+    ``"observation"`` (order: ``observation_keys``), a float32 6-D action in [-1, 1],
+    ``"success"`` and ``"failure_reason"`` next to the observation.
+
+    ``overrides`` replace fields of the task's settings (e.g. ``time_limit_s=20``).
+    """
+    raw = load(task, seed=seed, **overrides)
+    keys = observation_keys(raw)
+    base = ComposerEnv(raw, device=device)
+    return TransformedEnv(base, Compose(
+        DoubleToFloat(in_keys=[*keys, "reward"], in_keys_inv=["action"]),
+        CatTensors(in_keys=keys, out_key=OBSERVATION_KEY),
+    ))
+
+
+class GymnasiumEnv(gymnasium.Env):
+    """A gymnasium view of a task: flat float64 observation (order: ``observation_keys``),
+    6-D action in [-1, 1], ``info`` with ``success`` and ``failure_reason``."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(CONTROL_HZ)}
+
+    def __init__(self, task: str, render_mode: Literal["rgb_array"] | None = None,
+                 **overrides) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self._env = load(task, **overrides)
+        self._keys = observation_keys(self._env)
+        size = sum(int(np.prod(spec.shape)) for spec in self._env.observation_spec().values())
+        self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (size,), np.float64)
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (6,), np.float64)
+
+    @property
+    def composer_env(self) -> reshil_envs.Environment:
+        return self._env
+
+    def _flatten(self, observation: dict) -> np.ndarray:
+        return np.concatenate([np.ravel(observation[key]) for key in self._keys])
+
+    def _info(self) -> dict:
+        task = self._env.task
+        return {"success": bool(task.success), "failure_reason": FailureReason(task.failure)}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._env.random_state.seed(seed % 2**32)
+        timestep = self._env.reset()
+        return self._flatten(timestep.observation), self._info()
+
+    def step(self, action):
+        timestep = self._env.step(action)
+        terminated = timestep.last()
+        return (self._flatten(timestep.observation), float(timestep.reward), terminated, False,
+                self._info())
+
+    def render(self):
+        return self._env.physics.render(height=480, width=640, camera_id="overview")
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+
+
+# Evaluation with numpy policies ------------------------------------------------------
+
+PolicyName = Literal["expert", "random", "zero"]
+POLICY_NAMES: tuple[str, ...] = ("expert", "random", "zero")
+
+
+def make_policy(name: str, env: reshil_envs.Environment, *, seed: int
+                ) -> Callable[[dict], np.ndarray]:
+    """A numpy policy by name: ``expert`` (scripted, privileged), ``random`` (uniform in the
+    action box), ``zero`` (stand still)."""
+    if name == "expert":
+        return reshil_envs.make_expert(env)
+    if name == "random":
+        random_state = np.random.RandomState(seed)
+        return lambda observation: random_state.uniform(-1.0, 1.0, 6)
+    if name == "zero":
+        return lambda observation: np.zeros(6)
+    raise ValueError(f"unknown policy {name!r}; valid policies: {', '.join(POLICY_NAMES)}")
+
+
+def evaluate(
+    task: str,
+    policy: str,
+    *,
+    episodes: int,
+    seed: int,
+    operator: Literal["sim"] | None = None,
+    progress: Callable | None = None,
+) -> dict:
+    """Runs ``policy`` on ``episodes`` fixed initial configurations of ``task`` (derived
+    from ``seed``, the same for every policy) and summarises the results.
+
+    Returns a dict with ``episodes``, ``success_rate``, ``mean_cycle_time_s`` (over
+    successful episodes; None if there is none), ``intervention_ratio`` (human steps over
+    all steps), ``mean_return`` and the count of each failure reason.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if operator not in (None, "sim"):
+        raise ValueError(f"operator must be 'sim' or None, got {operator!r}")
+    env = load(task, seed=seed)
+    act = make_policy(policy, env, seed=seed)
+    human = reshil_envs.SimulatedOperator(env, seed=seed) if operator == "sim" else None
+    configs = reshil_envs.evaluation_configs(env, episodes, seed)
+    iterator = progress(configs) if progress is not None else configs
+    results = [reshil_envs.run_episode(env, act, operator=human, config=c) for c in iterator]
+    env.close()
+    return summarise(results, task=task, policy=policy, operator=operator, seed=seed)
+
+
+def summarise(results: list, **context) -> dict:
+    successes = [r for r in results if r.success]
+    steps = sum(r.steps for r in results)
+    failures = collections.Counter(r.failure.name.lower() for r in results if not r.success)
+    return {
+        **context,
+        "episodes": len(results),
+        "success_rate": len(successes) / len(results),
+        "mean_cycle_time_s": (float(np.mean([r.cycle_time_s for r in successes]))
+                              if successes else None),
+        "intervention_ratio": sum(r.human_steps for r in results) / steps,
+        "mean_return": float(np.mean([r.episode_return for r in results])),
+        "failures": dict(sorted(failures.items())),
+    }
+
+
+__all__ = ["ComposerEnv", "GymnasiumEnv", "INFO_KEYS", "OBSERVATION_KEY", "POLICY_NAMES",
+           "check_task_name", "evaluate", "load", "make_env", "make_policy",
+           "observation_keys", "summarise", "task_names"]
