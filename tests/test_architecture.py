@@ -1,0 +1,65 @@
+"""Which way imports run (SPEC section 2), and how the project installs."""
+
+from __future__ import annotations
+
+import ast
+import pathlib
+import subprocess
+import sys
+import zipfile
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _imports(path: pathlib.Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def test_envs_imports_only_the_simulator_stack():
+    allowed = {"__future__", "abc", "collections", "dataclasses", "enum", "os", "typing",
+               "mujoco", "dm_control", "dm_env", "numpy"}
+    for path in sorted((ROOT / "envs").glob("*.py")):
+        assert _imports(path) <= allowed, f"{path.name} imports {_imports(path) - allowed}"
+
+
+def test_only_the_adapter_imports_the_tasks():
+    for path in sorted((ROOT / "reshil").rglob("*.py")):
+        if path.name == "tasks.py":
+            continue
+        assert "reshil_envs" not in _imports(path), f"{path} imports reshil_envs"
+
+
+def test_installed_package_maps_envs_to_reshil_envs(tmp_path):
+    """Run from elsewhere, so the checkout is not on sys.path: ``reshil_envs`` resolves to
+    this checkout's envs/ (the editable install), and no top-level ``envs`` exists."""
+    probe = ("import importlib.util, reshil_envs; print(reshil_envs.__file__); "
+             "print(importlib.util.find_spec('envs'))")
+    out = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, check=True,
+                         capture_output=True, text=True).stdout.splitlines()
+    assert pathlib.Path(out[0]).parent == ROOT / "envs"
+    assert out[1] == "None"
+
+
+def test_wheel_installs_envs_as_reshil_envs(tmp_path):
+    """A regular (non-editable) install: the wheel holds reshil_envs/, never envs/."""
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
+                    "-q", "-w", str(tmp_path), str(ROOT)], check=True)
+    wheel = next(tmp_path.glob("reshil-*.whl"))
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "reshil_envs/__init__.py" in names and "reshil_envs/peg_in_hole.py" in names
+    assert not any(name.startswith("envs/") for name in names)
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q",
+                    "--target", str(target), str(wheel)], check=True)
+    probe = ("import reshil_envs, reshil; "
+             "print(reshil_envs.__file__); print(reshil_envs.task_names())")
+    out = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, check=True,
+                         capture_output=True, text=True,
+                         env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"}).stdout
+    assert str(target) in out and "peg_in_hole_easy" in out

@@ -1,0 +1,70 @@
+"""The reshil command line."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from reshil import cli
+
+
+def _run(capsys, *argv):
+    code = cli.main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_tasks_json(capsys):
+    code, out, _ = _run(capsys, "tasks", "--json")
+    assert code == 0
+    assert json.loads(out) == {"tasks": ["peg_in_hole_easy", "peg_in_hole_hard"]}
+
+
+def test_eval_json_has_the_documented_fields(capsys):
+    code, out, _ = _run(capsys, "eval", "--task", "peg_in_hole_easy", "--policy", "expert",
+                        "--episodes", "3", "--seed", "1", "--json", "--quiet")
+    assert code == 0
+    summary = json.loads(out)
+    assert summary["episodes"] == 3
+    assert summary["success_rate"] == 1.0
+    assert 1.0 < summary["mean_cycle_time_s"] < 10.0
+    assert summary["intervention_ratio"] == 0.0
+
+
+def test_eval_with_operator_counts_interventions(capsys):
+    code, out, _ = _run(capsys, "eval", "--task", "peg_in_hole_easy", "--policy", "zero",
+                        "--operator", "sim", "--episodes", "2", "--json", "--quiet")
+    assert code == 0
+    assert 0.0 < json.loads(out)["intervention_ratio"] < 1.0
+
+
+def test_eval_table_output(capsys):
+    code, out, _ = _run(capsys, "eval", "--task", "peg_in_hole_hard", "--policy", "random",
+                        "--episodes", "1", "--quiet")
+    assert code == 0
+    assert "success rate" in out and "intervention ratio" in out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["eval", "--task", "nope", "--policy", "expert"],
+     "unknown task 'nope'; registered tasks: peg_in_hole_easy, peg_in_hole_hard"),
+    (["eval", "--task", "peg_in_hole_easy", "--policy", "greedy"],
+     "unknown policy 'greedy'; valid policies: expert, random, zero"),
+    (["eval", "--task", "peg_in_hole_easy", "--policy", "zero", "--episodes", "0"],
+     "--episodes must be >= 1, got 0"),
+])
+def test_bad_input_is_a_clear_error_not_a_traceback(capsys, argv, message):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("command", [[], ["tasks"], ["eval"]])
+def test_help(capsys, command):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main([*command, "--help"])
+    assert exit_info.value.code == 0
+    assert "usage: reshil" in capsys.readouterr().out

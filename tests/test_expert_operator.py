@@ -1,0 +1,111 @@
+"""The scripted expert and the simulated operator."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import reshil_envs
+from reshil_envs import OperatorSettings, SimulatedOperator
+from reshil_envs.operator import Assessment
+
+from conftest import PEG_TASKS
+
+
+def _run(task, policy_name, *, operator: bool, episodes: int, seed: int = 0):
+    env = reshil_envs.load(task, seed=seed)
+    rng = np.random.RandomState(seed)
+    policy = {"expert": reshil_envs.make_expert(env),
+              "random": lambda observation: rng.uniform(-1, 1, 6)}[policy_name]
+    human = SimulatedOperator(env, seed=seed) if operator else None
+    results = [reshil_envs.run_episode(env, policy, operator=human, config=config)
+               for config in reshil_envs.evaluation_configs(env, episodes, seed)]
+    success = np.mean([r.success for r in results])
+    ratio = sum(r.human_steps for r in results) / sum(r.steps for r in results)
+    return success, ratio
+
+
+@pytest.mark.parametrize("task", PEG_TASKS)
+def test_expert_solves_the_task(task):
+    success, _ = _run(task, "expert", operator=False, episodes=20)
+    assert success >= 0.95
+
+
+@pytest.mark.parametrize("task", PEG_TASKS)
+def test_operator_rescues_a_random_policy_without_driving_everything(task):
+    success, ratio = _run(task, "random", operator=True, episodes=20)
+    assert success >= 0.8
+    assert 0.05 < ratio < 0.95
+
+
+@pytest.mark.parametrize("task", PEG_TASKS)
+def test_random_policy_alone_fails(task):
+    success, _ = _run(task, "random", operator=False, episodes=20)
+    assert success < 0.1
+
+
+def test_operator_leaves_the_expert_alone():
+    _, ratio = _run("peg_in_hole_easy", "expert", operator=True, episodes=10)
+    assert ratio == 0.0
+
+
+class _ScriptedMonitor:
+    """Replays a list of assessments, one per step."""
+
+    def __init__(self, assessments):
+        self._assessments = iter(assessments)
+
+    def assess(self, proposed_action):
+        return next(self._assessments)
+
+
+def _operator_with(assessments, **settings):
+    env = reshil_envs.load("peg_in_hole_easy", seed=0)
+    env.reset()
+    operator = SimulatedOperator(env, OperatorSettings(**settings), seed=0)
+    operator._monitor = _ScriptedMonitor(assessments)
+    return operator
+
+
+def test_takeover_waits_the_reaction_delay_and_release_needs_progress():
+    safe = Assessment(progress=0.10, dangers=(), committed=False)
+    danger = Assessment(progress=0.10, dangers=("force",), committed=False)
+    better = Assessment(progress=0.06, dangers=(), committed=False)  # 0.06 <= 0.7 * 0.10
+    operator = _operator_with([safe, danger, safe, safe, safe, safe, better, better],
+                              reaction_delay_steps=(2, 2), min_hold_steps=1)
+    controlled = [operator(None, np.zeros(6)) is not None for _ in range(8)]
+    # danger seen at step 1; two more policy steps (1, 2); human from step 3 until the
+    # progress reaches 70 % of the best so far (step 6), released there.
+    assert controlled == [False, False, False, True, True, True, False, False]
+
+
+def test_operator_finishes_an_insertion_it_started():
+    committed = Assessment(progress=0.001, dangers=(), committed=True)
+    danger = Assessment(progress=0.02, dangers=("misaligned",), committed=True)
+    operator = _operator_with([danger] + [committed] * 6, reaction_delay_steps=(0, 0))
+    controlled = [operator(None, np.zeros(6)) is not None for _ in range(7)]
+    assert all(controlled)
+
+
+def test_human_actions_stay_in_the_action_box():
+    env = reshil_envs.load("peg_in_hole_hard", seed=2)
+    operator = SimulatedOperator(env, OperatorSettings(action_noise=0.5), seed=2)
+    rng = np.random.RandomState(2)
+    timestep = env.reset()
+    while not timestep.last():
+        proposed = rng.uniform(-1, 1, 6)
+        human = operator(timestep.observation, proposed)
+        if human is not None:
+            assert np.all(np.abs(human) <= 1.0) and np.all(np.isfinite(human))
+        timestep = env.step(proposed if human is None else human)
+
+
+@pytest.mark.parametrize("field, value", [
+    ("reaction_delay_steps", (3, 1)), ("stall_steps", 0), ("release_fraction", 1.5),
+    ("gain_range", (0.0, 1.0)),
+])
+def test_operator_settings_validate_themselves(field, value):
+    with pytest.raises(ValueError, match=field):
+        dataclasses.replace(OperatorSettings(), **{field: value})
