@@ -18,9 +18,9 @@ from .controller import CartesianController, ControllerSettings
 from .ur5 import UR5
 
 CONTROL_HZ = 7.0  # the paper's control rate
-PHYSICS_SUBSTEPS = 36  # 36 x 3.97 ms per control step with implicitfast: peg contact is
-# stable (tests/test_peg_in_hole.py) at half the cost of 70 x 2.04 ms
-COMPOSER_SUBSTEPS = 2  # composer's loop runs twice per control step, 18 physics steps each
+PHYSICS_SUBSTEPS = 28  # 28 x 5.10 ms per control step with implicitfast: peg contact is
+# stable (tests/test_ur5.py, tests/test_peg_in_hole.py) at 40 % of the cost of 70 x 2.04 ms
+COMPOSER_SUBSTEPS = 2  # composer's loop runs twice per control step, 14 physics steps each
 SUCCESS_REWARD = 10.0  # the paper's sparse reward values
 FAILURE_REWARD = -2.0
 ACTION_DIM = 6
@@ -39,8 +39,8 @@ class Environment(composer.Environment):
     """A ``composer.Environment`` that advances many physics steps per composer substep.
 
     Stock composer calls ``physics.step()`` and two hooks from Python for every physics
-    step, which caps even a trivial model at ~740 control steps/s at 70 steps per control
-    step (measured: ``benchmarks/env_speed.py``). Our tasks have no per-substep hooks, so
+    step; the calls alone cost ~15 us each, as much as the physics of this model
+    (``benchmarks/env_speed.py`` times both ways). Our tasks have no per-substep hooks, so
     composer's loop runs ``COMPOSER_SUBSTEPS`` times per control step and each pass runs a
     block of physics steps in C. (Two passes rather than one: with a single pass composer's
     observation scheduler takes a slow path that costs ~100 us per step.) A task refuses to
