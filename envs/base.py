@@ -101,7 +101,6 @@ class InsertionTask(composer.Task, abc.ABC):
         self._arm.observables.joint_vel.enabled = True
         self._reset_episode_state()
 
-    # Composer bookkeeping ------------------------------------------------------------
 
     @property
     def physics_steps_per_control_step(self) -> int:
@@ -124,7 +123,7 @@ class InsertionTask(composer.Task, abc.ABC):
     @property
     def controller(self) -> CartesianController:
         if self._controller is None:
-            raise RuntimeError("the controller exists once the environment has been reset")
+            raise RuntimeError("the controller exists once an Environment has compiled the task")
         return self._controller
 
     def action_spec(self, physics) -> specs.BoundedArray:
@@ -149,7 +148,6 @@ class InsertionTask(composer.Task, abc.ABC):
             obs.enabled = True
         return observables
 
-    # Episode -------------------------------------------------------------------------
 
     def set_next_initial_config(self, config) -> None:
         """Use ``config`` for the next reset instead of a random draw (evaluation)."""
@@ -203,7 +201,6 @@ class InsertionTask(composer.Task, abc.ABC):
         joints.qpos = q
         joints.qvel = 0.0  # the controller holds this pose from its reset()
 
-    # Step ----------------------------------------------------------------------------
 
     def before_step(self, physics, action, random_state) -> None:
         action = validate_action(action)
@@ -247,7 +244,6 @@ class InsertionTask(composer.Task, abc.ABC):
     def get_discount(self, physics) -> float:
         return 0.0 if self.should_terminate_episode(physics) else 1.0
 
-    # Wrench --------------------------------------------------------------------------
 
     def _prepare_wrench_tare(self, physics) -> None:
         """The wrist F/T sensor carries the gripper and object; subtract their weight so the
@@ -270,7 +266,6 @@ class InsertionTask(composer.Task, abc.ABC):
         torque_static = rot.T @ _cross(com_offset, gravity_load)
         self.wrench = np.concatenate([force - force_static, torque - torque_static])
 
-    # Observations shared by tasks ----------------------------------------------------
 
     def tcp_pose(self, physics) -> tuple[np.ndarray, np.ndarray]:
         data, i = physics.data.ptr, self._tcp_site_id
@@ -281,7 +276,6 @@ class InsertionTask(composer.Task, abc.ABC):
         offset = geometry.matrix_to_rotvec(rotation @ self.controller.nominal_rotation.T)
         return np.concatenate([position, offset])
 
-    # Task-specific -------------------------------------------------------------------
 
     @abc.abstractmethod
     def _controller_bounds(self, physics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

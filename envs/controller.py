@@ -52,7 +52,8 @@ class ControllerSettings:
 
 
 class CartesianController:
-    """Maps normalised 6-D actions to joint servo targets for one arm in one physics.
+    """Turns normalised 6-D actions into actuator set points for one arm in one physics:
+    the Cartesian impedance's set point, or IK joint targets for joint servos.
 
     Args:
       physics: the composer physics holding the arm.
@@ -110,7 +111,7 @@ class CartesianController:
         """Anchors the commanded pose at the measured pose and holds it (call at every
         episode start, after placing the arm)."""
         self.commanded_pos, self.commanded_rot = self.tcp_pose(self._data.qpos)
-        self._set_ctrl(self.commanded_pos, self.commanded_rot, kinematics_done=True)
+        self._set_ctrl(self.commanded_pos, self.commanded_rot)
 
     def target_from_action(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The commanded pose after ``action``, clamped: near the measured pose, inside the
@@ -179,19 +180,18 @@ class CartesianController:
         """Moves the commanded pose by ``action`` and sets the actuators to it."""
         target_pos, target_rot = self.target_from_action(action)
         self.commanded_pos, self.commanded_rot = target_pos, target_rot
-        # target_from_action left the measured pose's kinematics in the scratch data.
-        self._set_ctrl(target_pos, target_rot, kinematics_done=True)
+        self._set_ctrl(target_pos, target_rot)
         return target_pos, target_rot
 
-    def _set_ctrl(self, position: np.ndarray, rotation: np.ndarray, *,
-                  kinematics_done: bool) -> None:
+    def _set_ctrl(self, position: np.ndarray, rotation: np.ndarray) -> None:
+        """Callers have just run ``tcp_pose`` on the measured qpos, so the scratch data
+        holds its kinematics (the IK starts from there)."""
         if self._cartesian:  # the impedance's set point, in its reference frame
             ctrl = np.concatenate([
                 self._reference_rot.T @ (position - self._reference_pos),
                 geometry.matrix_to_rotvec(self._reference_rot.T @ rotation)])
         else:
-            ctrl = self.solve_ik(None if kinematics_done else self._data.qpos, position,
-                                 rotation, kinematics_done=kinematics_done)
+            ctrl = self.solve_ik(None, position, rotation, kinematics_done=True)
         self._data.ctrl[self._actuator_ids] = np.clip(ctrl, self._ctrl_low, self._ctrl_high)
 
 

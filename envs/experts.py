@@ -47,13 +47,6 @@ class PegInHoleExpert:
     def reset(self) -> None:
         """Experts are stateless; present for the common policy interface."""
 
-    def errors(self) -> dict:
-        """Privileged alignment state: tip offset in the entrance frame and angle error."""
-        task, physics = self._env.task, self._env.physics
-        tip_local, peg_rot_local = task.peg_in_entrance_frame(physics)
-        return {"tip": tip_local, "angle": float(np.linalg.norm(
-            geometry.matrix_to_rotvec(peg_rot_local)))}
-
     def __call__(self, observation=None) -> np.ndarray:
         task, physics = self._env.task, self._env.physics
         s = self.settings
@@ -68,7 +61,7 @@ class PegInHoleExpert:
         rotation_error = geometry.matrix_to_rotvec(target_tcp_rot @ tcp_rot.T)
         angle = float(np.linalg.norm(rotation_error))
 
-        tip_local = entrance_rot.T @ (tip_pos - entrance)
+        tip_local = task.peg_in_entrance_frame(physics)[0]
         lateral = float(np.linalg.norm(tip_local[:2]))
         # Within most of the chamfer the lead-in captures the peg: descend, correcting.
         capturable = lateral < 0.7 * CHAMFER_M and angle < 2 * s.angle_tol_rad

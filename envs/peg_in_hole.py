@@ -131,7 +131,6 @@ class PegInHole(InsertionTask):
         rotation = geometry.rotvec_to_matrix(np.array(config.gripper_rotvec)) @ NOMINAL_TCP_ROTATION
         self.set_arm_pose(physics, entrance + np.array(config.tcp_offset), rotation, HOME_QPOS)
 
-    # Geometry, privileged (for success, the expert and the simulated operator) -------
 
     def after_compile(self, physics, random_state) -> None:
         mujoco.mj_kinematics(physics.model.ptr, physics.data.ptr)
@@ -164,7 +163,6 @@ class PegInHole(InsertionTask):
     def _check_task_failure(self, physics) -> bool:
         return False
 
-    # Observations --------------------------------------------------------------------
 
     def _task_observables(self) -> dict:
         return {

@@ -161,7 +161,6 @@ class GymnasiumEnv(gymnasium.Env):
             self._env = None
 
 
-# Evaluation with numpy policies ------------------------------------------------------
 
 PolicyName = Literal["expert", "random", "zero"]
 POLICY_NAMES: tuple[str, ...] = ("expert", "random", "zero")

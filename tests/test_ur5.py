@@ -117,6 +117,31 @@ def test_commanded_pose_respects_workspace_and_tilt_limits():
                 break
 
 
+def test_joint_servo_actuation_follows_the_commanded_pose():
+    """The controller's IK path for ``UR5(actuation="joint")``."""
+    arena = reshil_envs.arena.Workcell()
+    arm = ur5.UR5(actuation="joint")
+    arena.attach(arm)
+    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    physics.model.opt.timestep = 1.0 / 7 / reshil_envs.base.PHYSICS_SUBSTEPS
+    controller = reshil_envs.controller.CartesianController(
+        physics, arm, settings=reshil_envs.controller.ControllerSettings(),
+        workspace_low=np.full(3, -1.0), workspace_high=np.full(3, 1.0),
+        nominal_rotation=ur5.TOOL_DOWN_ROTATION)
+    start = np.array([-0.45, -0.11, 0.25])
+    physics.bind(arm.joints).qpos = controller.solve_ik(
+        physics.data.qpos.copy(), start, ur5.TOOL_DOWN_ROTATION, iterations=50)
+    controller.reset()
+    physics.forward()
+    for action in [np.array([0.5, 0.0, -0.5, 0.0, 0.0, 0.0])] * 5 + [np.zeros(6)] * 3:
+        controller.apply(action)
+        physics.step(reshil_envs.base.PHYSICS_SUBSTEPS)
+    np.testing.assert_allclose(controller.commanded_pos, start + [0.025, 0.0, -0.025],
+                               atol=1e-6)
+    np.testing.assert_allclose(physics.bind(arm.tcp_site).xpos, controller.commanded_pos,
+                               atol=0.001)
+
+
 def test_stock_composer_environment_is_refused():
     task = PegInHole(reshil_envs.peg_in_hole.EASY)
     env = composer.Environment(task, strip_singleton_obs_buffer_dim=True)
