@@ -1,0 +1,184 @@
+"""Intervention-aware reward shaping (the paper's Method, SPEC section 4.3).
+
+For each of the first ``K`` intervention segments of an episode, with onset at step ``t``
+(the first human step), the ``I`` autonomous transitions before it are penalised::
+
+    r[t - 1 - i] -= lambda_int * rho ** i,    i = 0 .. I - 1
+
+walking back from ``t - 1`` and stopping at the episode's start or at a human step: only
+autonomous transitions of the same episode are penalised.
+
+The penalty of a transition depends on up to ``I`` transitions after it, so it is not an env
+transform: ``InterventionRewardShaper`` holds back the last ``I`` transitions of each env
+until nothing later can change them, and is exact however the stream is cut into batches.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from tensordict import TensorDictBase
+
+from reshil import keys
+
+
+@dataclasses.dataclass(frozen=True)
+class ShapingConfig:
+    """The paper's appendix values by default."""
+
+    lambda_int: float = 0.05  # penalty scale, relative to the +10 / -2 sparse reward
+    rho: float = 0.6  # decay per step back from the onset
+    penalised_steps: int = 3  # I
+    penalised_onsets: int = 2  # K, per episode
+
+    def __post_init__(self) -> None:
+        if self.lambda_int < 0:
+            raise ValueError(f"lambda_int must be >= 0, got {self.lambda_int}")
+        if not 0 < self.rho <= 1:
+            raise ValueError(f"rho must be in (0, 1], got {self.rho}")
+        if self.penalised_steps < 0 or self.penalised_onsets < 0:
+            raise ValueError(
+                f"penalised_steps and penalised_onsets must be >= 0, got "
+                f"{self.penalised_steps} and {self.penalised_onsets}")
+
+
+def intervention_penalties(
+    intervention: torch.Tensor,
+    done: torch.Tensor,
+    config: ShapingConfig,
+    *,
+    previous_intervention: bool = False,
+    onsets_so_far: int = 0,
+    first_new: int = 0,
+) -> tuple[torch.Tensor, int]:
+    """Penalties (>= 0, to subtract) for one env's consecutive transitions.
+
+    Args:
+      intervention: [T] bool, the transition's action came from the operator.
+      done: [T] bool, the episode ends with this transition.
+      previous_intervention: whether the transition just before index 0 (same episode) was
+        human; an intervention at index 0 is then a continuation, not an onset.
+      onsets_so_far: onsets already counted in the episode running at index 0.
+      first_new: onsets before this index were already processed (streaming); their
+        penalties are not returned again.
+
+    Returns the [T] penalties and the onset count of the episode running at the end.
+    """
+    intervention = intervention.reshape(-1).tolist()
+    done = done.reshape(-1).tolist()
+    penalties = [0.0] * len(intervention)
+    onsets = onsets_so_far
+    previous = previous_intervention
+    episode_start = 0  # first index of the episode running at t (within this array)
+    for t, human in enumerate(intervention):
+        if human and not previous:
+            if onsets < config.penalised_onsets and t >= first_new:
+                for i in range(config.penalised_steps):
+                    j = t - 1 - i
+                    if j < episode_start or intervention[j]:
+                        break
+                    penalties[j] += config.lambda_int * config.rho ** i
+            onsets += 1
+        previous = human
+        if done[t]:
+            onsets, previous, episode_start = 0, False, t + 1
+    return torch.tensor(penalties, dtype=torch.float64), onsets
+
+
+class InterventionRewardShaper:
+    """Writes ``("next", "reward_shaped")`` into a stream of transitions, with look-ahead.
+
+    Feed it collector batches (``[T]`` for one env, ``[n_envs, T]`` for batched envs) in
+    order; it returns the transitions whose shaped reward is final, flattened to ``[N]``,
+    and holds back at most ``I`` per env. ``flush()`` returns what is held (at the end).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> shaper = InterventionRewardShaper(ShapingConfig())
+        >>> human = torch.tensor([False] * 10 + [True])
+        >>> batch = TensorDict({"intervention": human.unsqueeze(-1), "next": TensorDict(
+        ...     reward=torch.zeros(11, 1), done=torch.zeros(11, 1, dtype=torch.bool),
+        ...     batch_size=[11])}, batch_size=[11])
+        >>> ready = shaper(batch)  # the last 3 rows could still be penalised: held back
+        >>> ready.shape, round(ready["next", "reward_shaped"][-1].item(), 6)
+        (torch.Size([8]), -0.018)
+        >>> [round(r, 6) for r in shaper.flush()["next", "reward_shaped"].reshape(-1).tolist()]
+        [-0.03, -0.05, 0.0]
+    """
+
+    def __init__(self, config: ShapingConfig, *, intervention_key=keys.INTERVENTION,
+                 reward_key=("next", keys.REWARD), done_key=("next", keys.DONE),
+                 shaped_key=("next", keys.REWARD_SHAPED)) -> None:
+        self.config = config
+        self.intervention_key = intervention_key
+        self.reward_key = reward_key
+        self.done_key = done_key
+        self.shaped_key = shaped_key
+        self._held: dict[int, TensorDictBase] = {}
+        self._previous: dict[int, bool] = {}  # intervention flag just before the held rows
+        self._onsets: dict[int, int] = {}  # onsets counted in the episode before held rows
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        if batch.ndim == 1:
+            return self._process(0, batch)
+        if batch.ndim != 2:
+            raise ValueError(f"expected a batch of shape [T] or [n_envs, T], got {batch.shape}")
+        return torch.cat([self._process(env, batch[env]) for env in range(batch.shape[0])])
+
+    def flush(self) -> TensorDictBase | None:
+        """Releases every held transition (call once the stream has ended)."""
+        held = [td for td in self._held.values() if td.numel()]
+        self._held.clear()
+        self._previous.clear()
+        self._onsets.clear()
+        return torch.cat(held) if held else None
+
+    def _process(self, env: int, new: TensorDictBase) -> TensorDictBase:
+        new = new.clone(False)
+        new.set(self.shaped_key, new.get(self.reward_key).clone())  # penalties come next
+        held = self._held.get(env)
+        window = new if held is None else torch.cat([held, new])
+        first_new = 0 if held is None else held.shape[0]
+        intervention = window.get(self.intervention_key).reshape(-1).bool()
+        done = window.get(self.done_key).reshape(-1).bool()
+        penalties, _ = intervention_penalties(
+            intervention, done, self.config, previous_intervention=self._previous.get(env, False),
+            onsets_so_far=self._onsets.get(env, 0), first_new=first_new)
+        shaped = window.get(self.shaped_key)
+        window.set(self.shaped_key, (shaped.double() - penalties.reshape(shaped.shape)
+                                     ).to(shaped.dtype))
+
+        # Final: everything up to the last episode end, and all but the last I rows.
+        ends = torch.nonzero(done).reshape(-1)
+        last_end = int(ends[-1]) + 1 if len(ends) else 0
+        cut = max(last_end, window.shape[0] - self.config.penalised_steps)
+        ready, held = window[:cut], window[cut:]
+        # State for the next call: the episode running at the first held row.
+        previous, onsets = self._previous.get(env, False), self._onsets.get(env, 0)
+        if cut > 0:
+            _, onsets = intervention_penalties(intervention[:cut], done[:cut], self.config,
+                                               previous_intervention=previous,
+                                               onsets_so_far=onsets, first_new=cut)
+            previous = bool(intervention[cut - 1]) and not bool(done[cut - 1])
+        self._held[env], self._previous[env], self._onsets[env] = held, previous, onsets
+        return ready
+
+
+def format_transitions(batch: TensorDictBase) -> TensorDictBase:
+    """Collected rows -> the stored layout (see ``reshil.keys``): ``action`` becomes the
+    executed action, the policy's proposal moves to ``action_residual``, and the step's
+    ``intervention``, ``action_human`` and ``residual_nan`` move to the root."""
+    out = batch.clone(False)
+    nxt = out.get("next")
+    out.set(keys.ACTION_RESIDUAL, out.get(keys.ACTION))
+    out.set(keys.ACTION, nxt.pop(keys.ACTION_EXECUTED))
+    if keys.ACTION_EXECUTED in out.keys():  # the previous step's report, carried over
+        del out[keys.ACTION_EXECUTED]
+    for key in (keys.INTERVENTION, keys.ACTION_HUMAN, keys.RESIDUAL_NAN):
+        if key in nxt.keys():
+            out.set(key, nxt.pop(key))
+    return out
+
+
