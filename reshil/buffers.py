@@ -89,8 +89,9 @@ class PairedReplayBuffer:
     def dumps(self, path: str | pathlib.Path) -> None:
         """Writes both buffers (storage and sampler state) under ``path``."""
         path = pathlib.Path(path)
-        self.online.dumps(path / "online")
-        self.demo.dumps(path / "demo")
+        for name, buffer in (("online", self.online), ("demo", self.demo)):
+            (path / name).mkdir(parents=True, exist_ok=True)
+            buffer.dumps(path / name)
 
     def loads(self, path: str | pathlib.Path) -> None:
         """Reads both buffers back from ``dumps(path)``."""

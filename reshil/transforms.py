@@ -95,6 +95,7 @@ class ResidualActionTransform(Transform):
         self.base_policy = base_policy
         self._low, self._high = low, high
         self.nan_residuals = 0  # rows whose residual was not finite, over the lifetime
+        self._last_base: torch.Tensor | None = None  # a_base last written, per sub-env
 
     def _bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         if self._low is not None and self._high is not None:
@@ -108,29 +109,41 @@ class ResidualActionTransform(Transform):
     def _action_spec(self):
         return self.parent.full_action_spec[keys.ACTION]
 
-    def _base_action(self, tensordict: TensorDictBase) -> torch.Tensor:
+    def _base_action(self, tensordict: TensorDictBase,
+                     env_index: torch.Tensor | None = None) -> torch.Tensor:
+        """a_base for the rows of ``tensordict`` (sub-envs ``env_index``, default all)."""
         rows = tensordict.clone(False)
-        if keys.ENV_INDEX not in rows.keys():
-            rows.set(keys.ENV_INDEX, torch.arange(rows.numel()).reshape(rows.batch_size)
-                     if rows.batch_size else torch.tensor(0))
+        if env_index is None:
+            env_index = (torch.arange(rows.numel()).reshape(rows.batch_size)
+                         if rows.batch_size else torch.tensor(0))
+        rows.set(keys.ENV_INDEX, env_index)
         with torch.no_grad():
             return self.base_policy(rows).get(keys.ACTION_BASE)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        next_tensordict.set(keys.ACTION_BASE, self._base_action(next_tensordict))
+        self._last_base = self._base_action(next_tensordict)
+        next_tensordict.set(keys.ACTION_BASE, self._last_base)
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
                ) -> TensorDictBase:
         mask = _reset_mask(tensordict)
+        partial = mask is not None and self._last_base is not None and not bool(mask.all())
         if hasattr(self.base_policy, "reset"):
             self.base_policy.reset(None if mask is None else mask.reshape(-1))
-        fresh = self._base_action(tensordict_reset)
-        if mask is not None and keys.ACTION_BASE in tensordict.keys():
-            keep = ~mask.reshape(*tensordict_reset.batch_size, 1)  # sub-envs not reset
-            fresh = torch.where(keep, tensordict.get(keys.ACTION_BASE), fresh)
-        tensordict_reset.set(keys.ACTION_BASE, fresh)
-        _set_step_report_defaults(tensordict_reset, fresh, keys.ACTION_EXECUTED)
+        if partial:  # query only the sub-envs being reset: a stateful policy's other rows
+            # must not advance (TorchRL's reset tensordict holds only "_reset")
+            reset_rows = torch.nonzero(mask.reshape(-1)).reshape(-1)
+            base = self._last_base.clone()
+            flat = base.reshape(mask.numel(), -1)
+            flat[reset_rows] = self._base_action(
+                tensordict_reset.reshape(-1)[reset_rows], reset_rows).reshape(
+                    len(reset_rows), -1)
+        else:
+            base = self._base_action(tensordict_reset)
+        self._last_base = base
+        tensordict_reset.set(keys.ACTION_BASE, base)
+        _set_step_report_defaults(tensordict_reset, base, keys.ACTION_EXECUTED)
         tensordict_reset.set(keys.RESIDUAL_NAN,
                              torch.zeros(*tensordict_reset.batch_size, 1, dtype=torch.bool))
         return tensordict_reset
