@@ -52,8 +52,12 @@ class PairedReplayBuffer:
         self.demo = _buffer(capacity)
 
     def extend(self, transitions: TensorDictBase) -> None:
-        """Adds collected transitions: all to ``online``, the human ones to ``demo`` too."""
-        transitions = transitions.reshape(-1)
+        """Adds collected transitions: all to ``online``, the human ones to ``demo`` too.
+        An empty batch adds nothing. Rows are stored detached: a buffer holds data, not
+        autograd graphs."""
+        transitions = transitions.detach().reshape(-1)
+        if transitions.shape[0] == 0:
+            return
         self.online.extend(transitions)
         human = transitions.get(self.intervention_key).reshape(-1).bool()
         if human.any():
@@ -61,7 +65,7 @@ class PairedReplayBuffer:
 
     def extend_demos(self, demonstrations: TensorDictBase) -> None:
         """Adds the initial demonstrations (``demo`` only)."""
-        self.demo.extend(demonstrations.reshape(-1))
+        self.demo.extend(demonstrations.detach().reshape(-1))
 
     def split(self, batch_size: int) -> tuple[int, int]:
         """(rows from demo, rows from online) in a batch of ``batch_size``."""

@@ -66,6 +66,15 @@ def make_critic(observation_dim: int, action_dim: int, *,
     """Q(o, a) on the executed ``action``: writes ``state_action_value``.
 
     ``layer_norm`` adds LayerNorm after each hidden layer (RLPD-style critics, HIL-SERL).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> critic = make_critic(4, 2, layer_norm=True)
+        >>> td = TensorDict(observation=torch.randn(3, 4), action=torch.randn(3, 2),
+        ...                 batch_size=[3])
+        >>> critic(td)["state_action_value"].shape
+        torch.Size([3, 1])
     """
     mlp = MLP(in_features=observation_dim + action_dim, out_features=1,
               num_cells=list(hidden), activation_class=nn.ReLU,

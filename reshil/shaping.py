@@ -128,8 +128,9 @@ class InterventionRewardShaper:
         return torch.cat([self._process(env, batch[env]) for env in range(batch.shape[0])])
 
     def flush(self) -> TensorDictBase | None:
-        """Releases every held transition (call once the stream has ended)."""
-        held = [td for td in self._held.values() if td.numel()]
+        """Releases every held transition (call once the stream has ended); None when
+        nothing is held."""
+        held = [td for td in self._held.values() if td.shape[0] > 0]
         self._held.clear()
         self._previous.clear()
         self._onsets.clear()

@@ -1,0 +1,180 @@
+"""Updates per second of the Res-HIL learner: ``TD3BCResidualLoss`` against a plain-PyTorch
+update of the same networks and the same math, measured in one run.
+
+One update = critic step (both critics, MSE, grad-norm clip 10), and every ``policy_delay``
+updates an actor step (-Q1 + residual penalty + masked BC, clip 1) and a soft target update.
+
+    python benchmarks/update_speed.py                 # 1 thread, batch 64, 256x256 MLPs
+    python benchmarks/update_speed.py --iterations 2000 --repeats 5 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.objectives import SoftUpdate
+
+from reshil.loss import TD3BCResidualLoss
+from reshil.networks import make_critic, make_residual_actor
+
+GAMMA, TAU, NOISE, NOISE_CLIP = 0.97, 0.005, 0.2, 0.5
+LAMBDA_RES, LAMBDA_BC, POLICY_DELAY = 0.005, 0.4, 2
+
+
+def make_batches(count: int, batch: int, observation_dim: int, action_dim: int) -> list:
+    g = torch.Generator().manual_seed(0)
+
+    def rand(*shape):
+        return torch.rand(*shape, generator=g) * 2 - 1
+
+    return [TensorDict({
+        "observation": rand(batch, observation_dim), "action_base": 0.5 * rand(batch, action_dim),
+        "action": rand(batch, action_dim), "action_human": rand(batch, action_dim),
+        "intervention": torch.rand(batch, 1, generator=g) < 0.5,
+        "next": TensorDict({
+            "observation": rand(batch, observation_dim),
+            "action_base": 0.5 * rand(batch, action_dim),
+            "reward_shaped": rand(batch, 1), "done": torch.zeros(batch, 1, dtype=torch.bool),
+            "terminated": torch.zeros(batch, 1, dtype=torch.bool)}, batch_size=[batch]),
+    }, batch_size=[batch]) for _ in range(count)]
+
+
+class TorchRLLearner:
+    def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
+        self.loss = TD3BCResidualLoss(
+            make_residual_actor(observation_dim, action_dim, hidden=hidden),
+            make_critic(observation_dim, action_dim, hidden=hidden), bounds=(-1.0, 1.0),
+            gamma=GAMMA, lambda_res=LAMBDA_RES, lambda_bc=LAMBDA_BC,
+            policy_noise=NOISE, noise_clip=NOISE_CLIP)
+        self.actor_params = list(self.loss.actor_network_params.values(True, True))
+        self.critic_params = list(self.loss.qvalue_network_params.values(True, True))
+        self.actor_opt = torch.optim.Adam(self.actor_params, lr=3e-4)
+        self.critic_opt = torch.optim.Adam(self.critic_params, lr=3e-4)
+        self.updater = SoftUpdate(self.loss, tau=TAU)
+
+    def update(self, batch: TensorDict, step: int) -> None:
+        critic_loss, _ = self.loss.value_loss(batch)
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        nn.utils.clip_grad_norm_(self.critic_params, 10.0)
+        self.critic_opt.step()
+        if step % POLICY_DELAY == 0:
+            actor_loss, _ = self.loss.actor_loss(batch)
+            self.actor_opt.zero_grad()
+            actor_loss.backward()
+            nn.utils.clip_grad_norm_(self.actor_params, 1.0)
+            self.actor_opt.step()
+            self.updater.step()
+
+
+class PlainLearner:
+    """The same update written directly in PyTorch (what CleanRL's TD3 file does)."""
+
+    def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
+        def mlp(inputs, outputs):
+            layers, width = [], inputs
+            for h in hidden:
+                layers += [nn.Linear(width, h), nn.ReLU()]
+                width = h
+            return nn.Sequential(*layers, nn.Linear(width, outputs))
+
+        self.actor = mlp(observation_dim + action_dim, action_dim)
+        self.critics = nn.ModuleList([mlp(observation_dim + action_dim, 1) for _ in range(2)])
+        self.actor_target = copy.deepcopy(self.actor)
+        self.critics_target = copy.deepcopy(self.critics)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
+        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=3e-4)
+
+    def residual(self, actor, observation, base):
+        return torch.tanh(actor(torch.cat([observation, base], -1)))
+
+    def update(self, batch: TensorDict, step: int) -> None:
+        o, a, base = batch["observation"], batch["action"], batch["action_base"]
+        nxt = batch["next"]
+        with torch.no_grad():
+            noise = (torch.randn_like(a) * NOISE).clamp(-NOISE_CLIP, NOISE_CLIP)
+            next_action = (nxt["action_base"] + self.residual(
+                self.actor_target, nxt["observation"], nxt["action_base"]) + noise).clamp(-1, 1)
+            next_input = torch.cat([nxt["observation"], next_action], -1)
+            next_q = torch.min(*(q(next_input) for q in self.critics_target))
+            target = nxt["reward_shaped"] + GAMMA * (1 - nxt["terminated"].float()) * next_q
+        current = torch.cat([o, a], -1)
+        critic_loss = sum(((q(current) - target) ** 2).mean() for q in self.critics)
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        nn.utils.clip_grad_norm_(self.critics.parameters(), 10.0)
+        self.critic_opt.step()
+        if step % POLICY_DELAY == 0:
+            residual = self.residual(self.actor, o, base)
+            q1 = self.critics[0](torch.cat([o, base + residual], -1))
+            human = batch["intervention"].squeeze(-1)
+            bc = ((residual - (batch["action_human"] - base)) ** 2).sum(-1)[human].mean()
+            actor_loss = (-q1.mean() + LAMBDA_RES * (residual ** 2).sum(-1).mean()
+                          + LAMBDA_BC * bc)
+            self.actor_opt.zero_grad()
+            actor_loss.backward()
+            nn.utils.clip_grad_norm_(self.actor.parameters(), 1.0)
+            self.actor_opt.step()
+            with torch.no_grad():
+                for net, target_net in ((self.actor, self.actor_target),
+                                        (self.critics, self.critics_target)):
+                    for p, p_target in zip(net.parameters(), target_net.parameters()):
+                        p_target.lerp_(p, TAU)
+
+
+def rate(learner, batches: list, iterations: int) -> float:
+    for step in range(20):  # warm-up
+        learner.update(batches[step % len(batches)], step)
+    start = time.perf_counter()
+    for step in range(iterations):
+        learner.update(batches[step % len(batches)], step)
+    return iterations / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--iterations", type=int, default=1000, help="updates per repeat")
+    parser.add_argument("--repeats", type=int, default=5, help="medians are over repeats")
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--observation-dim", type=int, default=28, help="the peg tasks' 28")
+    parser.add_argument("--action-dim", type=int, default=6)
+    parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    hidden = tuple(args.hidden)
+    batches = make_batches(32, args.batch, args.observation_dim, args.action_dim)
+    torchrl = TorchRLLearner(args.observation_dim, args.action_dim, hidden)
+    plain = PlainLearner(args.observation_dim, args.action_dim, hidden)
+    ours, theirs, ratios = [], [], []
+    for _ in range(args.repeats):  # interleaved: both see the same machine load
+        ours.append(rate(torchrl, batches, args.iterations))
+        theirs.append(rate(plain, batches, args.iterations))
+        ratios.append(ours[-1] / theirs[-1])
+    result = {"torchrl_updates_per_s": statistics.median(ours),
+              "plain_updates_per_s": statistics.median(theirs),
+              "torchrl_over_plain": statistics.median(ratios),
+              "batch": args.batch, "hidden": list(hidden), "threads": args.threads,
+              "iterations": args.iterations, "repeats": args.repeats}
+    if args.json:
+        print(json.dumps(result))
+        return
+    print(f"batch {args.batch}, MLPs {hidden}, obs {args.observation_dim}, action "
+          f"{args.action_dim}, {args.threads} thread(s), {args.repeats} x {args.iterations}")
+    print(f"  TD3BCResidualLoss  {result['torchrl_updates_per_s']:7.0f} updates/s (median)")
+    print(f"  plain PyTorch      {result['plain_updates_per_s']:7.0f} updates/s (median)")
+    print(f"  ratio              {result['torchrl_over_plain']:7.2f}")
+
+
+if __name__ == "__main__":
+    main()

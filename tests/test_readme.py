@@ -1,0 +1,26 @@
+"""The README's code examples run."""
+
+from __future__ import annotations
+
+import pathlib
+import re
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _block_after(marker: str, language: str) -> str:
+    text = (ROOT / "README.md").read_text()
+    match = re.search(rf"<!-- {marker} -->\s*```{language}\n(.*?)```", text, re.S)
+    assert match, f"no {language} block after <!-- {marker} --> in README.md"
+    return match.group(1)
+
+
+def test_loss_example_runs(capsys):
+    exec(compile(_block_after("loss-example", "python"), "README.md", "exec"), {})
+    assert "critic" in capsys.readouterr().out
+
+
+def test_ci_runs_the_readme_test_command():
+    command = _block_after("test-command", "bash").strip()
+    assert "pytest" in command
+    assert "test-command" in (ROOT / ".ci" / "run").read_text()
