@@ -111,6 +111,32 @@ def make_env(
     ))
 
 
+def composer_env_of(env) -> reshil_envs.Environment:
+    """The composer environment inside a (transformed) TorchRL env from ``make_env``."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    if not isinstance(base, ComposerEnv):
+        raise TypeError(f"expected an env from reshil.tasks.make_env, got {type(base).__name__}")
+    return base._env
+
+
+class SimulatedOperator:
+    """``reshil_envs.SimulatedOperator`` behind the torch operator interface of
+    ``reshil.transforms.InterventionTransform``: it watches the task of ``env`` (a
+    ``make_env`` environment) and returns a float32 tensor when it takes over."""
+
+    def __init__(self, env, settings: reshil_envs.OperatorSettings | None = None, *,
+                 seed: int | None = None) -> None:
+        self._operator = reshil_envs.SimulatedOperator(
+            composer_env_of(env), settings or reshil_envs.OperatorSettings(), seed=seed)
+
+    def reset(self) -> None:
+        self._operator.reset()
+
+    def __call__(self, observation, proposed_action: torch.Tensor) -> torch.Tensor | None:
+        human = self._operator(None, proposed_action.detach().cpu().double().numpy())
+        return None if human is None else torch.as_tensor(human, dtype=torch.float32)
+
+
 class GymnasiumEnv(gymnasium.Env):
     """A gymnasium view of a task: flat float64 observation (order: ``observation_keys``),
     6-D action in [-1, 1], ``info`` with ``success`` and ``failure_reason``."""
@@ -227,5 +253,5 @@ def summarise(results: list, **context) -> dict:
 
 
 __all__ = ["ComposerEnv", "GymnasiumEnv", "INFO_KEYS", "OBSERVATION_KEY", "POLICY_NAMES",
-           "check_task_name", "evaluate", "load", "make_env", "make_policy",
+           "SimulatedOperator", "check_task_name", "composer_env_of", "evaluate", "load", "make_env", "make_policy",
            "observation_keys", "summarise", "task_names"]

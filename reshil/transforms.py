@@ -155,6 +155,9 @@ class ResidualActionTransform(Transform):
         if bad.any():
             self.nan_residuals += int(bad.sum())
             residual = torch.where(bad, torch.zeros_like(residual), residual)
+        if not torch.isfinite(base).all():
+            raise ValueError(f"the base policy produced a non-finite action_base {base}; "
+                             "nothing was executed")
         low, high = self._bounds()
         executed = torch.clamp(base + residual, low.to(base), high.to(base))
         tensordict.set(keys.ACTION, executed)

@@ -85,3 +85,25 @@ def test_flat_observation_order_is_the_composer_order():
     keys = observation_keys(raw)
     assert keys == ["tcp_pose", "wrench", "target_pos", "peg_tilt_estimate",
                     "ur5/joint_pos", "ur5/joint_vel"]
+
+
+def test_res_hil_transforms_run_on_a_task_with_the_simulated_operator():
+    from tensordict.nn import TensorDictModule
+    from torchrl.envs import Compose
+
+    from reshil.shaping import format_transitions
+    from reshil.tasks import SimulatedOperator
+    from reshil.transforms import InterventionTransform, ResidualActionTransform
+
+    env = make_env("peg_in_hole_easy", seed=0)
+    standing_still = TensorDictModule(lambda o: torch.zeros(*o.shape[:-1], 6),
+                                      in_keys=["observation"], out_keys=["action_base"])
+    env.append_transform(Compose(InterventionTransform([SimulatedOperator(env, seed=0)]),
+                                 ResidualActionTransform(standing_still)))
+    check_env_specs(env)
+    rollout = format_transitions(env.rollout(105, policy=lambda td: td.set(
+        "action", torch.zeros(6))))
+    human = rollout["intervention"].reshape(-1)
+    assert human.any() and not human.all()  # a base that stands still gets rescued
+    assert torch.equal(rollout["action"][human], rollout["action_human"][human])
+    assert torch.equal(rollout["action"][~human], rollout["action_base"][~human])

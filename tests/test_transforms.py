@@ -116,3 +116,14 @@ def test_intervention_replaces_the_action_and_is_reported():
             torch.testing.assert_close(out["next", "action_human"] - td["action_base"],
                                        1.5 - td["action_base"])
         td = env.step_mdp(out)
+
+
+def test_a_non_finite_base_action_is_refused_not_executed():
+    import pytest
+
+    env = TransformedEnv(GymEnv("Pendulum-v1"), ResidualActionTransform(TensorDictModule(
+        lambda o: o[..., :1] * float("nan"), in_keys=["observation"], out_keys=["action_base"])))
+    td = env.reset()
+    td["action"] = torch.zeros(1)
+    with pytest.raises(ValueError, match="non-finite action_base"):
+        env.step(td)
