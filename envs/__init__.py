@@ -14,13 +14,16 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from .base import Environment, FailureReason, InsertionTask  # noqa: E402
-from .evaluation import EpisodeResult, evaluation_configs, run_episode  # noqa: E402
+from .demonstrator import Demonstrator, DemonstratorSettings  # noqa: E402
+from .evaluation import (EpisodeResult, demonstration_configs, evaluation_configs,  # noqa: E402
+                         run_episode)
 from .experts import make_expert  # noqa: E402
 from .operator import OperatorSettings, SimulatedOperator  # noqa: E402
 from .registry import load, task_names  # noqa: E402
 
 __all__ = [
-    "Environment", "EpisodeResult", "FailureReason", "InsertionTask", "OperatorSettings",
+    "Demonstrator", "DemonstratorSettings", "Environment", "EpisodeResult",
+    "demonstration_configs", "FailureReason", "InsertionTask", "OperatorSettings",
     "SimulatedOperator", "evaluation_configs", "load", "make_expert", "run_episode",
     "task_names",
 ]

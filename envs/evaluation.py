@@ -12,6 +12,7 @@ from .base import CONTROL_HZ, FailureReason
 # Random streams derived from one user seed, kept apart so that evaluation configurations
 # never coincide with the configurations demonstrations or training episodes start from.
 EVALUATION_STREAM = 0x5EA1
+DEMONSTRATION_STREAM = 0xD3E0
 
 
 class Operator(Protocol):
@@ -34,6 +35,14 @@ def evaluation_configs(env, n: int, seed: int) -> list:
         raise ValueError(f"n must be >= 1, got {n}")
     random_state = np.random.RandomState(stream_seed(seed, EVALUATION_STREAM))
     return [env.task.sample_initial_config(random_state) for _ in range(n)]
+
+
+def demonstration_configs(env, seed: int):
+    """An endless stream of initial configurations for demonstrations: drawn apart from
+    ``evaluation_configs`` (another stream of the same seed)."""
+    random_state = np.random.RandomState(stream_seed(seed, DEMONSTRATION_STREAM))
+    while True:
+        yield env.task.sample_initial_config(random_state)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -43,9 +43,12 @@ class PegInHoleExpert:
             raise TypeError(f"PegInHoleExpert needs a PegInHole task, got {type(env.task)}")
         self._env = env
         self.settings = settings
+        # Where it believes the hole is, relative to where it is (entrance frame, m): zero for
+        # the expert; the demonstrator sets a small error it corrects once it feels contact.
+        self.aim_offset_m = np.zeros(3)
 
     def reset(self) -> None:
-        """Experts are stateless; present for the common policy interface."""
+        self.aim_offset_m = np.zeros(3)
 
     def __call__(self, observation=None) -> np.ndarray:
         task, physics = self._env.task, self._env.physics
@@ -54,6 +57,7 @@ class PegInHoleExpert:
         tcp_pos, tcp_rot = task.tcp_pose(physics)
         tip_pos, peg_rot = task.peg_pose(physics)
         entrance, entrance_rot = task.entrance_pose(physics)
+        entrance = entrance + entrance_rot @ self.aim_offset_m
         # The grasp (peg frame in the TCP frame) as it is now; the tilt is privileged.
         grasp_rot = tcp_rot.T @ peg_rot
         grasp_tip = tcp_rot.T @ (tip_pos - tcp_pos)
@@ -61,7 +65,7 @@ class PegInHoleExpert:
         rotation_error = geometry.matrix_to_rotvec(target_tcp_rot @ tcp_rot.T)
         angle = float(np.linalg.norm(rotation_error))
 
-        tip_local = task.peg_in_entrance_frame(physics)[0]
+        tip_local = task.peg_in_entrance_frame(physics)[0] - self.aim_offset_m
         lateral = float(np.linalg.norm(tip_local[:2]))
         # Within most of the chamfer the lead-in captures the peg: descend, correcting.
         capturable = lateral < 0.7 * CHAMFER_M and angle < 2 * s.angle_tol_rad

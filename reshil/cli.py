@@ -3,6 +3,8 @@
     reshil tasks [--json]
     reshil eval --task peg_in_hole_easy --policy expert --episodes 50 --seed 0 [--json]
     reshil eval --task peg_in_hole_hard --policy random --operator sim
+    reshil demos collect --task peg_in_hole_easy --n 20 --seed 0 --out demos/easy-20
+    reshil demos info demos/easy-20
 
 Run ``reshil COMMAND --help`` for each command's options.
 """
@@ -63,6 +65,40 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_demos_collect(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from reshil import demos
+
+    demos.check_output(args.out, overwrite=args.overwrite)  # before any work or progress bar
+    with tqdm(total=args.n, desc=f"demos {args.task}", unit="demo", disable=args.quiet,
+              file=sys.stderr) as bar:
+        def progress(successes: int, attempts: int) -> None:
+            bar.update(successes - bar.n)
+            bar.set_postfix(attempts=attempts)
+
+        path, metadata = demos.collect(args.task, episodes=args.n, seed=args.seed,
+                                       out=args.out, overwrite=args.overwrite,
+                                       progress=progress)
+    print(f"wrote {metadata['episodes']} demonstrations ({metadata['transitions']} "
+          f"transitions, {metadata['attempts']} attempts) to {path}")
+    return 0
+
+
+def _cmd_demos_info(args: argparse.Namespace) -> int:
+    from reshil import demos
+
+    info = demos.summary(args.path)
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    width = max(len(name) for name in info)
+    for name, value in info.items():
+        shown = f"{value:.3f}" if isinstance(value, float) else value
+        print(f"{name.replace('_', ' '):<{width}}  {shown}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="reshil",
@@ -101,6 +137,34 @@ def build_parser() -> argparse.ArgumentParser:
                                   "failures")
     eval_parser.add_argument("--quiet", action="store_true", help="no progress bar")
     eval_parser.set_defaults(func=_cmd_eval)
+
+    demos_parser = commands.add_parser(
+        "demos", help="record and inspect demonstration datasets",
+        description="Record demonstrations from the human-like demonstrator (the scripted "
+                    "expert with a person's variability: speed, noise, hesitations, "
+                    "detours, aiming errors it corrects on contact), or summarise a dataset.")
+    demos_commands = demos_parser.add_subparsers(dest="demos_command", required=True,
+                                                 metavar="DEMOS_COMMAND")
+    collect_parser = demos_commands.add_parser(
+        "collect", help="record N successful demonstrations to a dataset directory",
+        description="Record N successful demonstrations of a task into DIR (a TensorDict "
+                    "memory map plus metadata.json; schema in reshil/demos.py). Initial "
+                    "configurations are drawn apart from the evaluation configurations.")
+    collect_parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
+    collect_parser.add_argument("--n", type=int, default=20,
+                                help="successful demonstrations to record (default: 20)")
+    collect_parser.add_argument("--seed", type=int, default=0,
+                                help="seeds the configurations and the demonstrator")
+    collect_parser.add_argument("--out", required=True, help="dataset directory to write")
+    collect_parser.add_argument("--overwrite", action="store_true",
+                                help="replace --out if it exists")
+    collect_parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    collect_parser.set_defaults(func=_cmd_demos_collect)
+    info_parser = demos_commands.add_parser("info", help="summarise a dataset",
+                                            description="Summarise a demonstration dataset.")
+    info_parser.add_argument("path", help="dataset directory")
+    info_parser.add_argument("--json", action="store_true", help="print one JSON object")
+    info_parser.set_defaults(func=_cmd_demos_info)
     return parser
 
 
@@ -109,7 +173,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except ValueError as error:
+    except (ValueError, FileExistsError, FileNotFoundError) as error:
         parser.exit(2, f"reshil {args.command}: error: {error}\n")
 
 

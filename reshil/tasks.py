@@ -15,6 +15,7 @@ This is the only module of ``reshil`` that imports ``reshil_envs``: the method's
 from __future__ import annotations
 
 import collections
+import dataclasses
 from typing import Callable, Literal
 
 import reshil_envs  # first: it sets MUJOCO_GL=egl, which must precede importing dm_control
@@ -51,6 +52,12 @@ def load(task: str, *, seed: int | None = None, **overrides) -> reshil_envs.Envi
 def observation_keys(env: composer.Environment) -> list[str]:
     """The observation entries that make up the flat policy observation, in order."""
     return list(env.observation_spec().keys())
+
+
+def flatten_observation(observation: dict, keys: list[str]) -> np.ndarray:
+    """The flat observation: the entries of ``keys`` concatenated, as ``make_env``'s
+    ``CatTensors`` does."""
+    return np.concatenate([np.ravel(observation[key]) for key in keys])
 
 
 class ComposerEnv(DMControlWrapper):
@@ -107,7 +114,9 @@ def make_env(
     base = ComposerEnv(raw, device=device)
     return TransformedEnv(base, Compose(
         DoubleToFloat(in_keys=[*keys, "reward"], in_keys_inv=["action"]),
-        CatTensors(in_keys=keys, out_key=OBSERVATION_KEY),
+        # sort=False: CatTensors sorts keys by default; keep observation_keys' order, the one
+        # the gymnasium env and the demonstration datasets use.
+        CatTensors(in_keys=keys, out_key=OBSERVATION_KEY, sort=False),
     ))
 
 
@@ -159,7 +168,7 @@ class GymnasiumEnv(gymnasium.Env):
         return self._env
 
     def _flatten(self, observation: dict) -> np.ndarray:
-        return np.concatenate([np.ravel(observation[key]) for key in self._keys])
+        return flatten_observation(observation, self._keys)
 
     def _info(self) -> dict:
         task = self._env.task
@@ -236,6 +245,60 @@ def evaluate(
     return summarise(results, task=task, policy=policy, operator=operator, seed=seed)
 
 
+def collect_demonstrations(task: str, *, episodes: int, seed: int,
+                           settings: reshil_envs.DemonstratorSettings | None = None,
+                           max_attempts: int | None = None,
+                           progress: Callable[[int, int], None] | None = None) -> dict:
+    """Records ``episodes`` successful episodes of the human-like demonstrator.
+
+    Initial configurations come from ``reshil_envs.demonstration_configs(seed)``, apart from
+    the evaluation configurations. Failed attempts are discarded (and counted).
+    Returns numpy arrays (``observation``, ``action``, ``reward``, ``next_observation``,
+    ``terminated``, ``episode``, ``step``) and the run's facts for the metadata.
+    ``progress(successes, attempts)`` is called after every attempt.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    settings = settings or reshil_envs.DemonstratorSettings()
+    max_attempts = max_attempts or 5 * episodes
+    env = load(task, seed=seed)
+    keys = observation_keys(env)
+    demonstrator = reshil_envs.Demonstrator(env, settings, seed=seed)
+    configs = reshil_envs.demonstration_configs(env, seed)
+    columns = collections.defaultdict(list)
+    attempts = successes = 0
+    while successes < episodes:
+        if attempts >= max_attempts:
+            raise RuntimeError(f"only {successes} of {episodes} demonstrations succeeded in "
+                               f"{attempts} attempts on {task}")
+        env.task.set_next_initial_config(next(configs))
+        timestep = env.reset()
+        demonstrator.reset()
+        episode = collections.defaultdict(list)
+        while not timestep.last():
+            action = demonstrator()
+            episode["observation"].append(flatten_observation(timestep.observation, keys))
+            episode["action"].append(action)
+            timestep = env.step(action)
+            episode["reward"].append(timestep.reward)
+            episode["next_observation"].append(flatten_observation(timestep.observation, keys))
+        attempts += 1
+        if env.task.success:
+            steps = len(episode["action"])
+            for name, values in episode.items():
+                columns[name].extend(values)
+            columns["terminated"].extend([False] * (steps - 1) + [True])
+            columns["episode"].extend([successes] * steps)
+            columns["step"].extend(range(steps))
+            successes += 1
+        if progress is not None:
+            progress(successes, attempts)
+    env.close()
+    arrays = {name: np.asarray(values) for name, values in columns.items()}
+    return {"arrays": arrays, "observation_keys": keys, "attempts": attempts,
+            "settings": dataclasses.asdict(settings)}
+
+
 def summarise(results: list, **context) -> dict:
     successes = [r for r in results if r.success]
     steps = sum(r.steps for r in results)
@@ -253,5 +316,6 @@ def summarise(results: list, **context) -> dict:
 
 
 __all__ = ["ComposerEnv", "GymnasiumEnv", "INFO_KEYS", "OBSERVATION_KEY", "POLICY_NAMES",
-           "SimulatedOperator", "check_task_name", "composer_env_of", "evaluate", "load", "make_env", "make_policy",
+           "SimulatedOperator", "check_task_name", "collect_demonstrations", "composer_env_of",
+           "flatten_observation", "evaluate", "load", "make_env", "make_policy",
            "observation_keys", "summarise", "task_names"]

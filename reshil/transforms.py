@@ -106,9 +106,6 @@ class ResidualActionTransform(Transform):
                             "; pass low/high to ResidualActionTransform")
         return spec.space.low, spec.space.high
 
-    def _action_spec(self):
-        return self.parent.full_action_spec[keys.ACTION]
-
     def _base_action(self, tensordict: TensorDictBase,
                      env_index: torch.Tensor | None = None) -> torch.Tensor:
         """a_base for the rows of ``tensordict`` (sub-envs ``env_index``, default all)."""
@@ -173,8 +170,10 @@ class ResidualActionTransform(Transform):
         return next_tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        action = self._action_spec()
-        observation_spec[keys.ACTION_BASE] = action.clone()
+        action = self.parent.full_action_spec[keys.ACTION]
+        # A base policy's output is not guaranteed in bounds (the executed action is).
+        observation_spec[keys.ACTION_BASE] = Unbounded(
+            shape=action.shape, dtype=action.dtype, device=action.device)
         observation_spec[keys.ACTION_EXECUTED] = action.clone()
         observation_spec[keys.RESIDUAL_NAN] = Categorical(
             2, shape=(*observation_spec.shape, 1), dtype=torch.bool,
