@@ -34,9 +34,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from reshil import tasks
 
     tasks.check_task_name(args.task)
-    if args.policy not in tasks.POLICY_NAMES:
+    if args.policy not in tasks.POLICY_NAMES and not args.policy.startswith("base:"):
         raise ValueError(f"unknown policy {args.policy!r}; valid policies: "
-                         f"{', '.join(tasks.POLICY_NAMES)}")
+                         f"{', '.join(tasks.POLICY_NAMES)}, base:CKPT")
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
 
@@ -99,6 +99,37 @@ def _cmd_demos_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_pretrain(args: argparse.Namespace) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from reshil import base_policy, demos
+
+    data, metadata = demos.load_dataset(args.demos)
+    if metadata["task"] != args.task:
+        raise ValueError(f"{args.demos} holds demonstrations of {metadata['task']!r}, "
+                         f"not {args.task!r}")
+    config = base_policy.ACTConfig(iterations=args.iterations, seed=args.seed,
+                                   chunk_size=args.chunk_size, hidden_dim=args.hidden_dim)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(args.threads)
+    try:
+        with tqdm(total=config.iterations, desc=f"pretrain ACT on {metadata['episodes']} demos",
+                  unit="it", disable=args.quiet, file=sys.stderr) as bar:
+            def progress(iteration: int, loss: float) -> None:
+                bar.update(1)
+                if iteration % 20 == 0:
+                    bar.set_postfix(loss=f"{loss:.3f}")
+
+            checkpoint = base_policy.pretrain(data, metadata, config, progress=progress)
+    finally:
+        torch.set_num_threads(threads)
+    path = base_policy.save_checkpoint(args.out, checkpoint)
+    print(f"wrote {path} (ACT {config.hidden_dim} hidden, chunk {config.chunk_size}, "
+          f"{config.iterations} iterations, {metadata['episodes']} demonstrations)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="reshil",
@@ -120,8 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
     eval_parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
     eval_parser.add_argument(
         "--policy", required=True,
-        help="expert (scripted, privileged state), random (uniform actions) or zero "
-             "(stand still)")
+        help="expert (scripted, privileged state), random (uniform actions), zero "
+             "(stand still), or base:CKPT (a pretrained ACT base policy, `reshil pretrain`)")
     eval_parser.add_argument(
         "--operator", choices=["sim"], default=None,
         help="put the simulated operator in the loop: it takes over when the motion is "
@@ -165,7 +196,41 @@ def build_parser() -> argparse.ArgumentParser:
     info_parser.add_argument("path", help="dataset directory")
     info_parser.add_argument("--json", action="store_true", help="print one JSON object")
     info_parser.set_defaults(func=_cmd_demos_info)
+
+    pretrain_parser = commands.add_parser(
+        "pretrain", help="train the ACT base policy on a demonstration dataset",
+        description="Train TorchRL's ACT (ACTModel + ACTLoss) on a demonstration dataset, "
+                    "with observation and action normalisation from the demos and chunked "
+                    "targets. The checkpoint holds weights, normalisation and config and "
+                    "loads with torch.load(..., weights_only=True).")
+    pretrain_parser.add_argument("--task", required=True, help="task the demos are of")
+    pretrain_parser.add_argument("--demos", required=True, help="dataset directory")
+    pretrain_parser.add_argument("--out", required=True, help="checkpoint file to write")
+    defaults = ACT_DEFAULTS
+    pretrain_parser.add_argument("--iterations", type=int, default=defaults.iterations,
+                                 help=f"training iterations (default: {defaults.iterations})")
+    pretrain_parser.add_argument("--chunk-size", type=int, default=defaults.chunk_size,
+                                 help=f"actions per chunk (default: {defaults.chunk_size})")
+    pretrain_parser.add_argument("--hidden-dim", type=int, default=defaults.hidden_dim,
+                                 help=f"transformer width (default: {defaults.hidden_dim})")
+    pretrain_parser.add_argument("--seed", type=int, default=0)
+    pretrain_parser.add_argument("--threads", type=int, default=2,
+                                 help="torch threads (default: 2, the machine's cores)")
+    pretrain_parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    pretrain_parser.set_defaults(func=_cmd_pretrain)
     return parser
+
+
+class _ACTDefaults:
+    """ACTConfig's defaults for --help without importing torch at parser build time."""
+
+    def __getattr__(self, name: str):
+        from reshil.base_policy import ACTConfig
+
+        return getattr(ACTConfig(), name)
+
+
+ACT_DEFAULTS = _ACTDefaults()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

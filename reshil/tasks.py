@@ -27,6 +27,7 @@ import torch  # noqa: E402
 from dm_control import composer  # noqa: E402
 from torchrl.data import Categorical, Unbounded  # noqa: E402
 from torchrl.envs import CatTensors, Compose, DoubleToFloat, TransformedEnv  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.libs.dm_control import DMControlWrapper  # noqa: E402
 
 OBSERVATION_KEY = "observation"
@@ -201,10 +202,36 @@ PolicyName = Literal["expert", "random", "zero"]
 POLICY_NAMES: tuple[str, ...] = ("expert", "random", "zero")
 
 
-def make_policy(name: str, env: reshil_envs.Environment, *, seed: int
+class BasePolicyRunner:
+    """A frozen base policy (``base:CKPT``) as a numpy policy on the raw composer env."""
+
+    def __init__(self, path: str, env: reshil_envs.Environment, *, task: str) -> None:
+        from reshil import base_policy
+
+        self._keys = observation_keys(env)
+        checkpoint = base_policy.load_checkpoint(
+            path, task=task, observation_dim=sum(
+                int(np.prod(s.shape)) for s in env.observation_spec().values()))
+        if checkpoint["observation_keys"] != self._keys:
+            raise ValueError(f"{path} was trained on observations {checkpoint['observation_keys']}, "
+                             f"the env gives {self._keys}")
+        self.policy = base_policy.FrozenACTPolicy(checkpoint, num_envs=1)
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def __call__(self, observation: dict) -> np.ndarray:
+        flat = torch.as_tensor(flatten_observation(observation, self._keys), dtype=torch.float32)
+        td = self.policy(TensorDict({"observation": flat, "env_index": torch.tensor(0)}))
+        return td["action_base"].double().numpy()
+
+
+def make_policy(name: str, env: reshil_envs.Environment, *, seed: int, task: str | None = None
                 ) -> Callable[[dict], np.ndarray]:
     """A numpy policy by name: ``expert`` (scripted, privileged), ``random`` (uniform in the
-    action box), ``zero`` (stand still)."""
+    action box), ``zero`` (stand still), ``base:CKPT`` (a pretrained ACT base policy)."""
+    if name.startswith("base:"):
+        return BasePolicyRunner(name.removeprefix("base:"), env, task=task)
     if name == "expert":
         return reshil_envs.make_expert(env)
     if name == "random":
@@ -212,7 +239,8 @@ def make_policy(name: str, env: reshil_envs.Environment, *, seed: int
         return lambda observation: random_state.uniform(-1.0, 1.0, 6)
     if name == "zero":
         return lambda observation: np.zeros(6)
-    raise ValueError(f"unknown policy {name!r}; valid policies: {', '.join(POLICY_NAMES)}")
+    raise ValueError(f"unknown policy {name!r}; valid policies: {', '.join(POLICY_NAMES)}, "
+                     "base:CKPT")
 
 
 def evaluate(
@@ -236,7 +264,7 @@ def evaluate(
     if operator not in (None, "sim"):
         raise ValueError(f"operator must be 'sim' or None, got {operator!r}")
     env = load(task, seed=seed)
-    act = make_policy(policy, env, seed=seed)
+    act = make_policy(policy, env, seed=seed, task=task)
     human = reshil_envs.SimulatedOperator(env, seed=seed) if operator == "sim" else None
     configs = reshil_envs.evaluation_configs(env, episodes, seed)
     iterator = progress(configs) if progress is not None else configs

@@ -1,0 +1,234 @@
+"""The frozen base policy: TorchRL's ACT (``ACTModel`` + ``ACTLoss``) pretrained from
+demonstrations, executed with action chunks and temporal ensembling.
+
+    ckpt = pretrain(data, metadata, ACTConfig())          # or: reshil pretrain ...
+    save_checkpoint("act.pt", ckpt)
+    policy = FrozenACTPolicy(load_checkpoint("act.pt"), num_envs=1)
+    td = policy(TensorDict(observation=obs, env_index=torch.tensor(0)))  # -> action_base
+
+The checkpoint holds only tensors and plain values, so it loads with
+``torch.load(..., weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+from typing import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from torchrl.modules.models import ACTModel
+from torchrl.objectives import ACTLoss
+
+from reshil import keys
+
+CHECKPOINT_FORMAT = "reshil-act-1"
+STD_FLOOR = 1e-3  # normalisation: features that barely vary in the demos stay finite
+
+
+@dataclasses.dataclass(frozen=True)
+class ACTConfig:
+    """ACT size and training. The defaults are the small ACT that NOTES.md measured at ~1 ms
+    per inference step and ~140 ms per batch-64 iteration on one core (the class defaults,
+    10.6M parameters, cost ~990 ms per iteration)."""
+
+    chunk_size: int = 16  # actions per prediction (2.3 s at 7 Hz)
+    hidden_dim: int = 128
+    num_encoder_layers: int = 2
+    num_decoder_layers: int = 2
+    nheads: int = 8
+    latent_dim: int = 32
+    dropout: float = 0.1
+    kl_weight: float = 10.0  # ACT's value
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    batch_size: int = 64
+    iterations: int = 2000
+    temporal_ensemble_k: float = 0.01  # ACT's exp(-k i) weights, oldest prediction first
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("chunk_size", "hidden_dim", "num_encoder_layers", "num_decoder_layers",
+                     "batch_size", "iterations"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.hidden_dim % self.nheads:
+            raise ValueError(f"hidden_dim ({self.hidden_dim}) must be divisible by nheads "
+                             f"({self.nheads})")
+        if self.temporal_ensemble_k < 0:
+            raise ValueError(f"temporal_ensemble_k must be >= 0, got {self.temporal_ensemble_k}")
+
+
+def chunk_targets(actions: torch.Tensor, episode: torch.Tensor, chunk: int) -> torch.Tensor:
+    """``[N, chunk, A]``: for each step, its action and the ``chunk - 1`` after it in the same
+    episode; past the episode's end the last action repeats (``ACTLoss`` has no pad mask)."""
+    n = actions.shape[0]
+    offsets = torch.arange(chunk)
+    index = torch.arange(n).unsqueeze(-1) + offsets  # [N, chunk]
+    last_of_episode = torch.zeros(n, dtype=torch.long)
+    for value in episode.unique():
+        rows = torch.nonzero(episode == value).reshape(-1)
+        last_of_episode[rows] = rows.max()
+    index = torch.minimum(index, last_of_episode.unsqueeze(-1))
+    return actions[index]
+
+
+def normalisation(observation: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Mean and std of observations and actions, std floored at ``STD_FLOOR``."""
+    return {"observation_mean": observation.mean(0),
+            "observation_std": observation.std(0).clamp_min(STD_FLOOR),
+            "action_mean": action.mean(0), "action_std": action.std(0).clamp_min(STD_FLOOR)}
+
+
+def temporal_ensemble(predictions: torch.Tensor, k: float) -> torch.Tensor:
+    """ACT's temporal ensembling: ``predictions`` ``[m, A]`` are the actions predicted for the
+    current step, oldest first; weights ``exp(-k i)``, normalised."""
+    weights = torch.exp(-k * torch.arange(len(predictions), dtype=predictions.dtype))
+    return (weights.unsqueeze(-1) * predictions).sum(0) / weights.sum()
+
+
+def _model(config: ACTConfig, observation_dim: int, action_dim: int) -> ACTModel:
+    return ACTModel(observation_dim, action_dim, config.chunk_size, hidden_dim=config.hidden_dim,
+                    nheads=config.nheads, num_encoder_layers=config.num_encoder_layers,
+                    num_decoder_layers=config.num_decoder_layers,
+                    latent_dim=config.latent_dim, dropout=config.dropout)
+
+
+def pretrain(data: TensorDictBase, metadata: dict, config: ACTConfig = ACTConfig(), *,
+             progress: Callable[[int, float], None] | None = None) -> dict:
+    """Trains ACT on a demonstration dataset (``reshil.demos``); returns the checkpoint."""
+    torch.manual_seed(config.seed)
+    observation = data[keys.OBSERVATION].float()
+    action = data[keys.ACTION].float()
+    stats = normalisation(observation, action)
+    observation = (observation - stats["observation_mean"]) / stats["observation_std"]
+    chunks = chunk_targets((action - stats["action_mean"]) / stats["action_std"],
+                           data["episode"].reshape(-1), config.chunk_size)
+    model = _model(config, observation.shape[-1], action.shape[-1])
+    actor = TensorDictModule(model, in_keys=[keys.OBSERVATION, "action_chunk"],
+                             out_keys=["action_pred", "mu", "log_var"])
+    loss = ACTLoss(actor, kl_weight=config.kl_weight)
+    loss.set_keys(action_chunk="action_chunk")  # its default is ("vla_action", "chunk")
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr,
+                                  weight_decay=config.weight_decay)
+    generator = torch.Generator().manual_seed(config.seed)
+    model.train()
+    for iteration in range(config.iterations):
+        rows = torch.randint(len(observation), (config.batch_size,), generator=generator)
+        terms = loss(TensorDict({keys.OBSERVATION: observation[rows],
+                                 "action_chunk": chunks[rows]}, batch_size=[len(rows)]))
+        optimizer.zero_grad()
+        terms["loss_act"].backward()
+        optimizer.step()
+        if progress is not None:
+            progress(iteration, float(terms["loss_act"].detach()))
+    return {"format": CHECKPOINT_FORMAT, "task": metadata["task"],
+            "observation_keys": list(metadata["observation_keys"]),
+            "observation_dim": int(observation.shape[-1]), "action_dim": int(action.shape[-1]),
+            "demonstrations": int(metadata["episodes"]), "config": dataclasses.asdict(config),
+            "stats": stats, "state_dict": model.state_dict()}
+
+
+def save_checkpoint(path: str | pathlib.Path, checkpoint: dict) -> pathlib.Path:
+    """Writes atomically: a crash mid-write never corrupts an existing checkpoint."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    staging = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(checkpoint, staging)
+    os.replace(staging, path)
+    return path
+
+
+def load_checkpoint(path: str | pathlib.Path, *, task: str | None = None,
+                    observation_dim: int | None = None) -> dict:
+    """Loads with ``weights_only=True`` and checks it is an ACT checkpoint for ``task`` with
+    ``observation_dim`` inputs (when given)."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        checkpoint = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as error:  # torch raises several types for corrupt or unsafe files
+        raise ValueError(f"{path} is not a loadable weights-only checkpoint: "
+                         f"{str(error).splitlines()[0]}") from error
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a reshil ACT checkpoint (format "
+                         f"{CHECKPOINT_FORMAT!r})")
+    if task is not None and checkpoint["task"] != task:
+        raise ValueError(f"{path} was trained on {checkpoint['task']!r}, not {task!r}")
+    if observation_dim is not None and checkpoint["observation_dim"] != observation_dim:
+        raise ValueError(f"{path} expects observations of size "
+                         f"{checkpoint['observation_dim']}, the env gives {observation_dim}")
+    return checkpoint
+
+
+class FrozenACTPolicy(TensorDictModuleBase):
+    """ACT as a frozen base policy: reads ``observation`` (and ``env_index``), writes
+    ``action_base``.
+
+    Every step it predicts a chunk for each row and temporally ensembles all the chunks
+    still covering the current step (ACT's scheme, weights ``exp(-k i)`` oldest first).
+    State is kept per sub-env (``num_envs``, rows located by ``env_index``) and cleared by
+    ``reset(mask)`` for the sub-envs in ``mask`` only. Eval mode, no parameter requires
+    grad.
+    """
+
+    def __init__(self, checkpoint: dict, *, num_envs: int = 1,
+                 temporal_ensemble_k: float | None = None) -> None:
+        super().__init__()
+        self.config = ACTConfig(**checkpoint["config"])
+        self.k = self.config.temporal_ensemble_k if temporal_ensemble_k is None \
+            else temporal_ensemble_k
+        self.model = _model(self.config, checkpoint["observation_dim"], checkpoint["action_dim"])
+        self.model.load_state_dict(checkpoint["state_dict"])
+        self.model.eval()
+        for parameter in self.model.parameters():
+            parameter.requires_grad_(False)
+        for name, value in checkpoint["stats"].items():
+            self.register_buffer(name, value.clone())
+        self.in_keys = [keys.OBSERVATION, keys.ENV_INDEX]
+        self.out_keys = [keys.ACTION_BASE]
+        self.num_envs = num_envs
+        self._history: list[list[tuple[int, torch.Tensor]]] = [[] for _ in range(num_envs)]
+        self._steps = [0] * num_envs
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        """Clears the chunk state of the sub-envs where ``mask`` is True (all if None)."""
+        envs = range(self.num_envs) if mask is None else torch.nonzero(
+            mask.reshape(-1)).reshape(-1).tolist()
+        for env in envs:
+            self._history[env] = []
+            self._steps[env] = 0
+
+    def train(self, mode: bool = True) -> FrozenACTPolicy:
+        return super().train(False)  # frozen: dropout stays off whatever a caller asks
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get(keys.OBSERVATION)
+        rows = observation.reshape(-1, observation.shape[-1]).float()
+        env_index = tensordict.get(keys.ENV_INDEX, None)
+        envs = (torch.zeros(1, dtype=torch.long) if env_index is None
+                else env_index.reshape(-1)).tolist()
+        if len(envs) != rows.shape[0]:
+            raise ValueError(f"{len(envs)} env_index values for {rows.shape[0]} observations")
+        normalised = (rows - self.observation_mean) / self.observation_std
+        chunks, _, _ = self.model(normalised)  # z = 0 at inference
+        actions = []
+        for row, env in enumerate(envs):
+            if not 0 <= env < self.num_envs:
+                raise ValueError(f"env_index {env} outside 0..{self.num_envs - 1}")
+            t, history = self._steps[env], self._history[env]
+            history.append((t, chunks[row]))
+            history[:] = [(start, chunk) for start, chunk in history
+                          if t - start < self.config.chunk_size]
+            current = torch.stack([chunk[t - start] for start, chunk in history])
+            actions.append(temporal_ensemble(current, self.k))
+            self._steps[env] = t + 1
+        action = torch.stack(actions) * self.action_std + self.action_mean
+        tensordict.set(keys.ACTION_BASE,
+                       action.reshape(*observation.shape[:-1], -1).to(observation.dtype))
+        return tensordict

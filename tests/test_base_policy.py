@@ -1,0 +1,135 @@
+"""The ACT base policy: pretraining, checkpoints, frozen execution with temporal ensembling."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from reshil import base_policy, cli, demos
+from reshil.base_policy import ACTConfig, FrozenACTPolicy
+
+TINY = ACTConfig(chunk_size=4, hidden_dim=32, nheads=4, num_encoder_layers=1,
+                 num_decoder_layers=1, latent_dim=8, iterations=5, batch_size=16)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = tmp_path_factory.mktemp("act") / "demos"
+    demos.collect("peg_in_hole_easy", episodes=2, seed=0, out=path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def checkpoint(dataset):
+    data, metadata = demos.load_dataset(dataset)
+    return base_policy.pretrain(data, metadata, TINY)
+
+
+def test_temporal_ensembling_matches_a_hand_computation():
+    predictions = torch.tensor([[1.0], [2.0], [3.0]])  # oldest first
+    weights = [1.0, math.exp(-0.5), math.exp(-1.0)]
+    expected = sum(w * p for w, p in zip(weights, [1.0, 2.0, 3.0])) / sum(weights)
+    assert base_policy.temporal_ensemble(predictions, 0.5).item() == pytest.approx(expected)
+    assert base_policy.temporal_ensemble(predictions, 0.0).item() == pytest.approx(2.0)
+
+
+def test_chunk_targets_stay_inside_their_episode():
+    actions = torch.arange(5.0).unsqueeze(-1)
+    chunks = base_policy.chunk_targets(actions, torch.tensor([0, 0, 0, 1, 1]), 3)
+    assert chunks.squeeze(-1).tolist() == [[0, 1, 2], [1, 2, 2], [2, 2, 2], [3, 4, 4], [4, 4, 4]]
+
+
+def test_policy_ensembles_the_chunks_covering_the_step(checkpoint):
+    policy = FrozenACTPolicy(checkpoint, temporal_ensemble_k=0.3)
+    observations = torch.randn(3, checkpoint["observation_dim"])
+    outputs = [policy(TensorDict(observation=o, env_index=torch.tensor(0)))["action_base"]
+               for o in observations]
+    normalised = (observations - policy.observation_mean) / policy.observation_std
+    with torch.no_grad():
+        chunks = policy.model(normalised)[0]  # the chunk predicted at each step
+    current = torch.stack([chunks[0, 2], chunks[1, 1], chunks[2, 0]])  # oldest first
+    expected = base_policy.temporal_ensemble(current, 0.3) * policy.action_std + policy.action_mean
+    torch.testing.assert_close(outputs[2], expected)
+
+
+def test_chunk_state_resets_only_for_the_sub_envs_being_reset(checkpoint):
+    policy = FrozenACTPolicy(checkpoint, num_envs=2)
+    fresh = FrozenACTPolicy(checkpoint, num_envs=2)
+    observations = torch.randn(4, 2, checkpoint["observation_dim"])
+    both = torch.tensor([0, 1])
+    for t in range(3):
+        policy(TensorDict(observation=observations[t], env_index=both, batch_size=[2]))
+    policy.reset(torch.tensor([True, False]))
+    after = policy(TensorDict(observation=observations[3], env_index=both, batch_size=[2]))
+    first_step = fresh(TensorDict(observation=observations[3], env_index=both, batch_size=[2]))
+    torch.testing.assert_close(after["action_base"][0], first_step["action_base"][0])
+    assert not torch.allclose(after["action_base"][1], first_step["action_base"][1])
+    assert policy._steps == [1, 4]
+
+
+def test_base_policy_is_frozen(checkpoint):
+    policy = FrozenACTPolicy(checkpoint)
+    policy.train()
+    assert not policy.training and not policy.model.training
+    assert not any(p.requires_grad for p in policy.parameters())
+
+
+def test_checkpoint_round_trips(checkpoint, tmp_path):
+    path = base_policy.save_checkpoint(tmp_path / "act.pt", checkpoint)
+    loaded = base_policy.load_checkpoint(path, task="peg_in_hole_easy", observation_dim=28)
+    for name, value in checkpoint["state_dict"].items():
+        assert torch.equal(loaded["state_dict"][name], value)
+    observation = torch.randn(28)
+    a = FrozenACTPolicy(checkpoint)(TensorDict(observation=observation))["action_base"]
+    b = FrozenACTPolicy(loaded)(TensorDict(observation=observation))["action_base"]
+    assert torch.equal(a, b)
+
+
+def test_bad_checkpoints_give_clear_errors(checkpoint, tmp_path):
+    path = base_policy.save_checkpoint(tmp_path / "act.pt", checkpoint)
+    with pytest.raises(ValueError, match="trained on 'peg_in_hole_easy', not 'peg_in_hole_hard'"):
+        base_policy.load_checkpoint(path, task="peg_in_hole_hard")
+    with pytest.raises(ValueError, match="observations of size 28"):
+        base_policy.load_checkpoint(path, observation_dim=30)
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"\x00not a checkpoint" * 10)
+    with pytest.raises(ValueError, match="not a loadable weights-only checkpoint"):
+        base_policy.load_checkpoint(corrupt)
+    with pytest.raises(FileNotFoundError):
+        base_policy.load_checkpoint(tmp_path / "missing.pt")
+
+
+class _Payload:
+    """An arbitrary object: unpickling it could run code, so weights_only must refuse it."""
+
+
+def test_weights_only_loading_refuses_a_pickle_payload(tmp_path):
+    path = tmp_path / "payload.pt"
+    torch.save({"format": base_policy.CHECKPOINT_FORMAT, "payload": _Payload()}, path)
+    with pytest.raises(ValueError, match="weights-only"):
+        base_policy.load_checkpoint(path)
+
+
+def test_pretrain_and_eval_from_the_command_line(dataset, tmp_path, capsys):
+    out = tmp_path / "cli.pt"
+    assert cli.main(["pretrain", "--task", "peg_in_hole_easy", "--demos", str(dataset),
+                     "--out", str(out), "--iterations", "3", "--chunk-size", "4",
+                     "--hidden-dim", "32", "--quiet"]) == 0
+    assert out.is_file() and "wrote" in capsys.readouterr().out
+    assert cli.main(["eval", "--task", "peg_in_hole_easy", "--policy", f"base:{out}",
+                     "--episodes", "1", "--json", "--quiet"]) == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == 1
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["pretrain", "--task", "peg_in_hole_hard", "--demos", str(dataset),
+                  "--out", str(out), "--quiet"])
+    assert exit_info.value.code == 2
+    assert "demonstrations of 'peg_in_hole_easy'" in capsys.readouterr().err
+
+
+def test_act_config_validates_itself():
+    with pytest.raises(ValueError, match="divisible by nheads"):
+        ACTConfig(hidden_dim=30, nheads=8)
