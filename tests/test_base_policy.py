@@ -133,3 +133,18 @@ def test_pretrain_and_eval_from_the_command_line(dataset, tmp_path, capsys):
 def test_act_config_validates_itself():
     with pytest.raises(ValueError, match="divisible by nheads"):
         ACTConfig(hidden_dim=30, nheads=8)
+
+
+def test_frozen_act_is_a_base_policy_for_the_residual_transform(checkpoint):
+    from torchrl.envs.utils import check_env_specs
+
+    from reshil.tasks import make_env
+    from reshil.transforms import ResidualActionTransform
+
+    env = make_env("peg_in_hole_easy", seed=0)
+    policy = FrozenACTPolicy(checkpoint)
+    env.append_transform(ResidualActionTransform(policy))
+    check_env_specs(env)
+    rollout = env.rollout(5, policy=lambda td: td.set("action", torch.zeros(6)))
+    assert torch.equal(rollout["next", "action_executed"],
+                       rollout["action_base"].clamp(-1.0, 1.0))

@@ -1,0 +1,84 @@
+"""ACT trained on 20 and on 100 demonstrations, in the layout of the paper's Table II rows
+"ACT (20 demos)" and "ACT (100 demos)": success on 50 fixed evaluation configurations,
+mean over seeds, for each registered task.
+
+    python benchmarks/base_policy.py --out runs/base_policy            # 3 seeds, all tasks
+    python benchmarks/base_policy.py --tasks peg_in_hole_easy --seeds 0 --iterations 500
+
+Demonstrations and checkpoints are cached under --out, so an interrupted run resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import statistics
+import time
+
+import torch
+
+from reshil import base_policy, demos, tasks
+
+PAPER = {"ACT (20 demos)": {"peg_in_hole_easy": 36, "peg_in_hole_hard": 28},
+         "ACT (100 demos)": {"peg_in_hole_easy": 84, "peg_in_hole_hard": 60}}
+
+
+def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: int,
+            episodes: int) -> dict:
+    cell = out / task / f"{n_demos}demos-seed{seed}"
+    result_file = cell / "result.json"
+    if result_file.is_file():
+        return json.loads(result_file.read_text())
+    cell.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    dataset = cell / "demos"
+    if not dataset.is_dir():
+        demos.collect(task, episodes=n_demos, seed=seed, out=dataset)
+    collected = time.perf_counter()
+    checkpoint_path = cell / "act.pt"
+    if not checkpoint_path.is_file():
+        data, metadata = demos.load_dataset(dataset)
+        config = base_policy.ACTConfig(iterations=iterations, seed=seed)
+        base_policy.save_checkpoint(checkpoint_path,
+                                    base_policy.pretrain(data, metadata, config))
+    trained = time.perf_counter()
+    summary = tasks.evaluate(task, f"base:{checkpoint_path}", episodes=episodes, seed=0)
+    result = {**summary, "n_demos": n_demos, "train_seed": seed, "iterations": iterations,
+              "collect_s": collected - start, "pretrain_s": trained - collected,
+              "eval_s": time.perf_counter() - trained}
+    result_file.write_text(json.dumps(result, indent=2))
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="runs/base_policy", help="cache and results folder")
+    parser.add_argument("--tasks", nargs="+", default=tasks.task_names())
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--iterations", type=int, default=base_policy.ACTConfig().iterations)
+    parser.add_argument("--episodes", type=int, default=50, help="evaluation configurations")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    out = pathlib.Path(args.out)
+    rows = {}
+    for label, n_demos in (("ACT (20 demos)", 20), ("ACT (100 demos)", 100)):
+        for task in args.tasks:
+            results = [run_one(task, n_demos, seed, out, args.iterations, args.episodes)
+                       for seed in args.seeds]
+            rates = [100 * r["success_rate"] for r in results]
+            rows.setdefault(label, {})[task] = (statistics.mean(rates), min(rates), max(rates))
+            print(f"{label} {task}: {rates} "
+                  f"(pretrain {statistics.mean(r['pretrain_s'] for r in results):.0f} s)")
+    header = "| Method | " + " | ".join(args.tasks) + " |"
+    print("\n" + header + "\n|" + "---|" * (len(args.tasks) + 1))
+    for label, cells in rows.items():
+        shown = [f"{mean:.0f} ({low:.0f}-{high:.0f}; paper {PAPER[label].get(task, '-')})"
+                 for task, (mean, low, high) in cells.items()]
+        print(f"| {label} | " + " | ".join(shown) + " |")
+
+
+if __name__ == "__main__":
+    main()
