@@ -19,6 +19,12 @@ class ResidualMLP(nn.Module):
     training ``a_res`` is exactly 0 and the executed action is exactly ``a_base``; the
     hidden layers keep their default initialisation so gradients flow from the first step.
     ``scale`` bounds the residual (a documented config value: the paper leaves it open).
+
+    Example:
+        >>> import torch
+        >>> net = ResidualMLP(4, 2, hidden=(8,), scale=0.5, zero_init=False)
+        >>> bool(net(torch.randn(10, 4), torch.randn(10, 2)).abs().max() <= 0.5)
+        True
     """
 
     def __init__(self, observation_dim: int, action_dim: int, *,

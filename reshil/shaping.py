@@ -25,7 +25,12 @@ from reshil import keys
 
 @dataclasses.dataclass(frozen=True)
 class ShapingConfig:
-    """The paper's appendix values by default."""
+    """The paper's appendix values by default.
+
+    Example:
+        >>> ShapingConfig(penalised_onsets=3).lambda_int
+        0.05
+    """
 
     lambda_int: float = 0.05  # penalty scale, relative to the +10 / -2 sparse reward
     rho: float = 0.6  # decay per step back from the onset
