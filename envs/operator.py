@@ -129,6 +129,11 @@ class SimulatedOperator:
         self._random = np.random.RandomState(seed)
         self.reset()
 
+    @property
+    def random_state(self) -> np.random.RandomState:
+        """The generator of delays, noise and gains (a training checkpoint saves it)."""
+        return self._random
+
     def reset(self) -> None:
         """Forgets the previous episode; call at every episode start."""
         self.in_control = False

@@ -3,10 +3,11 @@ and every intervention transition), sampled in exact halves (SPEC section 4.4)."
 
 from __future__ import annotations
 
+import json
 import pathlib
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from reshil import keys
@@ -40,7 +41,7 @@ class PairedReplayBuffer:
         4
     """
 
-    def __init__(self, capacity: int = 1_000_000, *, demo_fraction: float = 0.5,
+    def __init__(self, capacity: int = 200_000, *, demo_fraction: float = 0.5,
                  intervention_key=keys.INTERVENTION) -> None:
         if not 0 < demo_fraction < 1:
             raise ValueError(f"demo_fraction must be in (0, 1), got {demo_fraction}")
@@ -91,20 +92,36 @@ class PairedReplayBuffer:
         return torch.cat([demo, online])
 
     def dumps(self, path: str | pathlib.Path) -> None:
-        """Writes both buffers (storage and sampler state) under ``path``."""
+        """Writes the rows both buffers hold (and each writer's cursor) under ``path``.
+
+        TorchRL's ``ReplayBuffer.dumps`` memory-maps the whole preallocated capacity (and
+        refuses an empty storage); this writes only the filled rows, as TensorDict memory
+        maps, so a checkpoint costs what the data costs.
+        """
         path = pathlib.Path(path)
         for name, buffer in (("online", self.online), ("demo", self.demo)):
-            (path / name).mkdir(parents=True, exist_ok=True)
-            buffer.dumps(path / name)
+            folder = path / name
+            folder.mkdir(parents=True, exist_ok=True)
+            rows = len(buffer)
+            if rows:
+                buffer.storage[:rows].memmap_(folder / "rows")
+            cursor = int(getattr(buffer.writer, "_cursor", rows))
+            (folder / "buffer.json").write_text(json.dumps({"rows": rows, "cursor": cursor}))
 
     def loads(self, path: str | pathlib.Path) -> None:
-        """Reads both buffers back from ``dumps(path)``."""
+        """Reads both buffers back from ``dumps(path)``, replacing what they held."""
         path = pathlib.Path(path)
         for name in ("online", "demo"):
-            if not (path / name).is_dir():
+            if not (path / name / "buffer.json").is_file():
                 raise FileNotFoundError(f"no {name} buffer under {path}")
-        self.online.loads(path / "online")
-        self.demo.loads(path / "demo")
+        for name in ("online", "demo"):
+            folder = path / name
+            info = json.loads((folder / "buffer.json").read_text())
+            buffer = _buffer(self.online.storage.max_size)
+            if info["rows"]:
+                buffer.extend(TensorDict.load_memmap(folder / "rows").to_tensordict())
+                buffer.writer._cursor = info["cursor"]
+            setattr(self, name, buffer)
 
 
 def label_demonstrations(demonstrations: TensorDictBase, base_policy, *,

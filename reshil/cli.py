@@ -5,6 +5,9 @@
     reshil eval --task peg_in_hole_hard --policy random --operator sim
     reshil demos collect --task peg_in_hole_easy --n 20 --seed 0 --out demos/easy-20
     reshil demos info demos/easy-20
+    reshil pretrain --task peg_in_hole_easy --demos demos/easy-20 --out act.pt
+    reshil train res_hil task=peg_in_hole_easy seed=0
+    reshil train --resume runs/train/res_hil-peg_in_hole_easy-seed0
 
 Run ``reshil COMMAND --help`` for each command's options.
 """
@@ -34,9 +37,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from reshil import tasks
 
     tasks.check_task_name(args.task)
-    if args.policy not in tasks.POLICY_NAMES and not args.policy.startswith("base:"):
+    if args.policy not in tasks.POLICY_NAMES and not args.policy.startswith(("base:", "run:")):
         raise ValueError(f"unknown policy {args.policy!r}; valid policies: "
-                         f"{', '.join(tasks.POLICY_NAMES)}, base:CKPT")
+                         f"{', '.join(tasks.POLICY_NAMES)}, base:CKPT, run:RUN_DIR")
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
 
@@ -130,12 +133,86 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    import pathlib
+    import warnings
+
+    import torch
+
+    import reshil_recipes
+    from reshil import train
+    from reshil.config import TrainConfig
+
+    if args.resume:
+        if args.recipe or args.overrides:
+            raise ValueError("--resume RUN_DIR continues a run with its saved recipe and "
+                             "config; give no recipe or key=value with it")
+        saved = train.RunFolder(args.resume).read_config()
+        recipe, run_dir = saved["recipe"], pathlib.Path(args.resume)
+        module, _ = reshil_recipes.resolve(recipe)
+        config = TrainConfig.from_dict(saved["config"])
+    else:
+        if not args.recipe:
+            raise ValueError("give a recipe (or --resume RUN_DIR); recipes: "
+                             f"{', '.join(reshil_recipes.recipe_names())}")
+        recipe = args.recipe
+        module, values = reshil_recipes.resolve(recipe)
+        config = TrainConfig.from_overrides(args.overrides, base=values)
+        run_dir = pathlib.Path(args.out or f"runs/train/{recipe}-{config.task}-seed{config.seed}")
+        if (run_dir / "config.json").exists() and not args.overwrite:
+            raise FileExistsError(f"{run_dir} holds a run; continue it with --resume {run_dir}, "
+                                  "or pass --overwrite or another --out")
+        if run_dir.exists() and args.overwrite:
+            import shutil
+
+            shutil.rmtree(run_dir)
+    torch.set_num_threads(config.threads)
+    warnings.filterwarnings("ignore", category=DeprecationWarning, module="torchrl")
+    setup = module.build(config, progress=not args.quiet)
+    logger = train.make_logger(config.logger, run_dir, recipe)
+    rows = train.train(setup, config, run_dir, recipe=recipe, resume=bool(args.resume),
+                       logger=logger, progress=not args.quiet)
+    print(train.results_table(setup, config, rows, recipe=recipe))
+    print(f"\nrun folder: {run_dir}\nplots: {run_dir / 'success_rate.png'}, "
+          f"{run_dir / 'intervention_ratio.png'}")
+    return 0
+
+
+def _train_epilog() -> str:
+    import reshil_recipes
+    from reshil.config import TrainConfig
+
+    lines = ["recipes:"]
+    for name in reshil_recipes.recipe_names():
+        module, values = reshil_recipes.resolve(name)
+        changes = " ".join(f"{k}={v}" for k, v in values.items()) or "(the defaults below)"
+        lines.append(f"  {name:<22} {changes}")
+    lines += ["", "config keys (key=value; defaults are the res_hil recipe's):",
+              TrainConfig.help_text()]
+    return "\n".join(lines)
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose epilog may be computed when help is printed (the train
+    epilog imports the recipes, hence torch: too slow for every command's start)."""
+
+    def __init__(self, *args, epilog_factory=None, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.epilog_factory = epilog_factory
+
+    def format_help(self) -> str:
+        if self.epilog_factory is not None:
+            self.epilog = self.epilog_factory()
+        return super().format_help()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="reshil",
         description="Human-in-the-loop residual RL (Res-HIL) on TorchRL, with simulated UR5 "
                     "insertion tasks.")
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                     parser_class=_Parser)
 
     tasks_parser = commands.add_parser("tasks", help="list the registered simulated tasks",
                                        description="List the registered simulated tasks.")
@@ -152,7 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
     eval_parser.add_argument(
         "--policy", required=True,
         help="expert (scripted, privileged state), random (uniform actions), zero "
-             "(stand still), or base:CKPT (a pretrained ACT base policy, `reshil pretrain`)")
+             "(stand still), base:CKPT (a pretrained ACT base policy, `reshil pretrain`), or "
+             "run:RUN_DIR (a training run's final base + residual policy, `reshil train`)")
     eval_parser.add_argument(
         "--operator", choices=["sim"], default=None,
         help="put the simulated operator in the loop: it takes over when the motion is "
@@ -218,6 +296,26 @@ def build_parser() -> argparse.ArgumentParser:
                                  help="torch threads (default: 2, the machine's cores)")
     pretrain_parser.add_argument("--quiet", action="store_true", help="no progress bar")
     pretrain_parser.set_defaults(func=_cmd_pretrain)
+    train_parser = commands.add_parser(
+        "train", help="train a recipe online (Res-HIL, its ablations) into a run folder",
+        formatter_class=argparse.RawDescriptionHelpFormatter, epilog_factory=_train_epilog,
+        description="Train RECIPE on a simulated task with the simulated operator in the "
+                    "loop. The run folder gets config.json, metrics.csv (one row per "
+                    "evaluation point), success/intervention plots, policy.pt and "
+                    "checkpoints; --resume continues a run that was stopped. The base "
+                    "policy comes from base_checkpoint=CKPT, or is made on the fly "
+                    "(n_demos demos, ACT pretraining) and cached under base_cache.")
+    train_parser.add_argument("recipe", nargs="?", help="recipe or preset name (below)")
+    train_parser.add_argument("overrides", nargs="*", metavar="key=value",
+                              help="config values over the recipe's (keys below)")
+    train_parser.add_argument("--out", help="run folder (default: "
+                                            "runs/train/RECIPE-TASK-seedSEED)")
+    train_parser.add_argument("--resume", metavar="RUN_DIR",
+                              help="continue a stopped run from its last checkpoint")
+    train_parser.add_argument("--overwrite", action="store_true",
+                              help="replace the run folder if it holds a run")
+    train_parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    train_parser.set_defaults(func=_cmd_train)
     return parser
 
 

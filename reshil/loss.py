@@ -53,7 +53,9 @@ class TD3BCResidualLoss(TD3Loss):
     base action; each critic regresses ``Q_i(o, a)`` on the stored *executed* action, and the
     loss is the sum over critics of the mean squared error.
 
-    Actor: ``-Q_1(o, a_base + a_res) + lambda_res ||a_res||^2 + lambda_bc L_BC``, where
+    Actor: ``-Q_1(o, clip(a_base + a_res)) + lambda_res ||a_res||^2 + lambda_bc L_BC``
+    (clipped to the action bounds as the env executes it; the critics are only ever
+    trained on in-bound actions), where
     ``L_BC`` is the mean of ``||a_res - (a_human - a_base)||^2`` over the rows with a human
     action (``intervention``: demonstrations and interventions; zero when there is none).
     The critics' parameters are detached in the actor loss, and the base policy is never run:
@@ -157,6 +159,9 @@ class TD3BCResidualLoss(TD3Loss):
         with self.actor_network_params.to_module(self.actor_network,
                                                  preserve_module_state=False):
             rows = self.actor_network(rows)
+        # Q is a function of the executed action, clip(a_base + a_res): the critics never
+        # see anything outside the bounds, so the actor must not climb Q out there.
+        rows.set(k.action, torch.clamp(rows.get(k.action), self.min_action, self.max_action))
         with self._cached_detach_qvalue_network_params[0].to_module(
                 self.qvalue_network, preserve_module_state=False):
             q1 = self.qvalue_network(rows.select(*self.qvalue_network.in_keys, strict=False))

@@ -12,8 +12,32 @@ from torchrl.modules import MLP, ValueOperator
 from reshil import keys
 
 
+class Normalise(nn.Module):
+    """``(o - loc) / scale`` with fixed statistics (buffers: saved, moved, never trained).
+
+    Raw observations mix metres, radians and newtons (the wrench reaches tens of N while
+    positions move by millimetres); the demonstrations' statistics put every input on one
+    scale, as the base policy's normalisation does."""
+
+    def __init__(self, loc: torch.Tensor, scale: torch.Tensor) -> None:
+        super().__init__()
+        if (torch.as_tensor(scale) <= 0).any():
+            raise ValueError("observation scale must be positive everywhere")
+        self.register_buffer("loc", torch.as_tensor(loc, dtype=torch.float32).clone())
+        self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32).clone())
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return (observation - self.loc) / self.scale
+
+
+def _normaliser(observation_dim: int, loc, scale) -> Normalise:
+    if loc is None or scale is None:
+        return Normalise(torch.zeros(observation_dim), torch.ones(observation_dim))
+    return Normalise(loc, scale)
+
+
 class ResidualMLP(nn.Module):
-    """``a_res = scale * tanh(MLP([o, a_base]))``.
+    """``a_res = scale * tanh(MLP([normalise(o), a_base]))``.
 
     With ``zero_init`` only the output layer (weights and bias) starts at zero, so before
     training ``a_res`` is exactly 0 and the executed action is exactly ``a_base``; the
@@ -29,10 +53,12 @@ class ResidualMLP(nn.Module):
 
     def __init__(self, observation_dim: int, action_dim: int, *,
                  hidden: Sequence[int] = (256, 256), scale: float = 1.0,
-                 zero_init: bool = True) -> None:
+                 zero_init: bool = True, observation_loc: torch.Tensor | None = None,
+                 observation_scale: torch.Tensor | None = None) -> None:
         super().__init__()
         if scale <= 0:
             raise ValueError(f"scale must be positive, got {scale}")
+        self.normalise = _normaliser(observation_dim, observation_loc, observation_scale)
         self.mlp = MLP(in_features=observation_dim + action_dim, out_features=action_dim,
                        num_cells=list(hidden), activation_class=nn.ReLU)
         self.scale = scale
@@ -42,14 +68,34 @@ class ResidualMLP(nn.Module):
             nn.init.zeros_(output_layer.bias)
 
     def forward(self, observation: torch.Tensor, action_base: torch.Tensor) -> torch.Tensor:
-        return self.scale * torch.tanh(self.mlp(observation, action_base))
+        return self.scale * torch.tanh(self.mlp(self.normalise(observation), action_base))
+
+
+class CriticMLP(nn.Module):
+    """``Q(o, a) = MLP([normalise(o), a])``."""
+
+    def __init__(self, observation_dim: int, action_dim: int, *, hidden: Sequence[int],
+                 layer_norm: bool, observation_loc: torch.Tensor | None = None,
+                 observation_scale: torch.Tensor | None = None) -> None:
+        super().__init__()
+        self.normalise = _normaliser(observation_dim, observation_loc, observation_scale)
+        self.mlp = MLP(in_features=observation_dim + action_dim, out_features=1,
+                       num_cells=list(hidden), activation_class=nn.ReLU,
+                       norm_class=nn.LayerNorm if layer_norm else None,
+                       norm_kwargs=[{"normalized_shape": width} for width in hidden]
+                       if layer_norm else None)
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.mlp(self.normalise(observation), action)
 
 
 def make_residual_actor(observation_dim: int, action_dim: int, *,
                         hidden: Sequence[int] = (256, 256), scale: float = 1.0,
-                        zero_init: bool = True) -> TensorDictModule:
+                        zero_init: bool = True, observation_loc: torch.Tensor | None = None,
+                        observation_scale: torch.Tensor | None = None) -> TensorDictModule:
     """The residual actor pi_theta(o, a_base): reads ``observation`` and ``action_base``,
-    writes ``action_residual``.
+    writes ``action_residual``. ``observation_loc/scale`` normalise the observation
+    (identity when omitted).
 
     Example:
         >>> import torch
@@ -62,16 +108,19 @@ def make_residual_actor(observation_dim: int, action_dim: int, *,
     """
     return TensorDictModule(
         ResidualMLP(observation_dim, action_dim, hidden=hidden, scale=scale,
-                    zero_init=zero_init),
+                    zero_init=zero_init, observation_loc=observation_loc,
+                    observation_scale=observation_scale),
         in_keys=[keys.OBSERVATION, keys.ACTION_BASE], out_keys=[keys.ACTION_RESIDUAL])
 
 
 def make_critic(observation_dim: int, action_dim: int, *,
-                hidden: Sequence[int] = (256, 256), layer_norm: bool = False
-                ) -> ValueOperator:
+                hidden: Sequence[int] = (256, 256), layer_norm: bool = False,
+                observation_loc: torch.Tensor | None = None,
+                observation_scale: torch.Tensor | None = None) -> ValueOperator:
     """Q(o, a) on the executed ``action``: writes ``state_action_value``.
 
-    ``layer_norm`` adds LayerNorm after each hidden layer (RLPD-style critics, HIL-SERL).
+    ``layer_norm`` adds LayerNorm after each hidden layer (RLPD-style critics, HIL-SERL);
+    ``observation_loc/scale`` normalise the observation (identity when omitted).
 
     Example:
         >>> import torch
@@ -82,9 +131,7 @@ def make_critic(observation_dim: int, action_dim: int, *,
         >>> critic(td)["state_action_value"].shape
         torch.Size([3, 1])
     """
-    mlp = MLP(in_features=observation_dim + action_dim, out_features=1,
-              num_cells=list(hidden), activation_class=nn.ReLU,
-              norm_class=nn.LayerNorm if layer_norm else None,
-              norm_kwargs=[{"normalized_shape": width} for width in hidden]
-              if layer_norm else None)
-    return ValueOperator(mlp, in_keys=[keys.OBSERVATION, keys.ACTION])
+    return ValueOperator(
+        CriticMLP(observation_dim, action_dim, hidden=hidden, layer_norm=layer_norm,
+                  observation_loc=observation_loc, observation_scale=observation_scale),
+        in_keys=[keys.OBSERVATION, keys.ACTION])

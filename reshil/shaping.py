@@ -132,14 +132,19 @@ class InterventionRewardShaper:
             raise ValueError(f"expected a batch of shape [T] or [n_envs, T], got {batch.shape}")
         return torch.cat([self._process(env, batch[env]) for env in range(batch.shape[0])])
 
+    def pending(self) -> TensorDictBase | None:
+        """The transitions held back right now (not released; None when none are held)."""
+        held = [td for td in self._held.values() if td.shape[0] > 0]
+        return torch.cat(held) if held else None
+
     def flush(self) -> TensorDictBase | None:
         """Releases every held transition (call once the stream has ended); None when
         nothing is held."""
-        held = [td for td in self._held.values() if td.shape[0] > 0]
+        held = self.pending()
         self._held.clear()
         self._previous.clear()
         self._onsets.clear()
-        return torch.cat(held) if held else None
+        return held
 
     def _process(self, env: int, new: TensorDictBase) -> TensorDictBase:
         new = new.clone(False)

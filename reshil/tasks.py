@@ -129,6 +129,17 @@ def composer_env_of(env) -> reshil_envs.Environment:
     return base._env
 
 
+def evaluation_configs(env, n: int, seed: int) -> list:
+    """The ``n`` fixed evaluation configurations of ``seed`` for a ``make_env`` env (the
+    same list ``evaluate`` and every training run use)."""
+    return reshil_envs.evaluation_configs(composer_env_of(env), n, seed)
+
+
+def set_next_config(env, config) -> None:
+    """Pins the next reset of a ``make_env`` env to ``config``."""
+    composer_env_of(env).task.set_next_initial_config(config)
+
+
 class SimulatedOperator:
     """``reshil_envs.SimulatedOperator`` behind the torch operator interface of
     ``reshil.transforms.InterventionTransform``: it watches the task of ``env`` (a
@@ -141,6 +152,10 @@ class SimulatedOperator:
 
     def reset(self) -> None:
         self._operator.reset()
+
+    @property
+    def random_state(self) -> np.random.RandomState:
+        return self._operator.random_state
 
     def __call__(self, observation, proposed_action: torch.Tensor) -> torch.Tensor | None:
         human = self._operator(None, proposed_action.detach().cpu().double().numpy())
@@ -226,10 +241,51 @@ class BasePolicyRunner:
         return td["action_base"].double().numpy()
 
 
+class ResidualRunner:
+    """A trained run's final policy (``run:RUN_DIR``): its frozen base plus the residual
+    actor of ``RUN_DIR/policy.pt``, executing ``clip(a_base + a_res, -1, 1)``."""
+
+    def __init__(self, run_dir: str, env: reshil_envs.Environment, *, task: str) -> None:
+        import pathlib
+
+        from reshil.networks import make_residual_actor
+
+        path = pathlib.Path(run_dir) / "policy.pt"
+        if not path.is_file():
+            raise FileNotFoundError(f"{run_dir} holds no policy.pt (is it a training run?)")
+        saved = torch.load(path, weights_only=True, map_location="cpu")
+        if saved.get("format") != "reshil-residual-1":
+            raise ValueError(f"{path} is not a reshil residual policy")
+        if saved["task"] != task:
+            raise ValueError(f"{run_dir} was trained on {saved['task']!r}, not {task!r}")
+        self.base = BasePolicyRunner(saved["base_checkpoint"], env, task=task)
+        self.actor = make_residual_actor(saved["observation_dim"], saved["action_dim"],
+                                         hidden=saved["hidden_sizes"],
+                                         scale=saved["residual_scale"])
+        self.actor.load_state_dict(saved["actor"])
+        self.actor.eval()
+        self._keys = observation_keys(env)
+
+    def reset(self) -> None:
+        self.base.reset()
+
+    @torch.no_grad()
+    def __call__(self, observation: dict) -> np.ndarray:
+        base = self.base(observation)
+        flat = torch.as_tensor(flatten_observation(observation, self._keys), dtype=torch.float32)
+        td = self.actor(TensorDict(observation=flat,
+                                   action_base=torch.as_tensor(base, dtype=torch.float32)))
+        residual = td["action_residual"].double().numpy()
+        return np.clip(base + residual, -1.0, 1.0)
+
+
 def make_policy(name: str, env: reshil_envs.Environment, *, seed: int, task: str | None = None
                 ) -> Callable[[dict], np.ndarray]:
     """A numpy policy by name: ``expert`` (scripted, privileged), ``random`` (uniform in the
-    action box), ``zero`` (stand still), ``base:CKPT`` (a pretrained ACT base policy)."""
+    action box), ``zero`` (stand still), ``base:CKPT`` (a pretrained ACT base policy),
+    ``run:RUN_DIR`` (a training run's final base + residual policy)."""
+    if name.startswith("run:"):
+        return ResidualRunner(name.removeprefix("run:"), env, task=task)
     if name.startswith("base:"):
         return BasePolicyRunner(name.removeprefix("base:"), env, task=task)
     if name == "expert":
@@ -240,7 +296,7 @@ def make_policy(name: str, env: reshil_envs.Environment, *, seed: int, task: str
     if name == "zero":
         return lambda observation: np.zeros(6)
     raise ValueError(f"unknown policy {name!r}; valid policies: {', '.join(POLICY_NAMES)}, "
-                     "base:CKPT")
+                     "base:CKPT, run:RUN_DIR")
 
 
 def evaluate(
@@ -345,5 +401,5 @@ def summarise(results: list, **context) -> dict:
 
 __all__ = ["ComposerEnv", "GymnasiumEnv", "INFO_KEYS", "OBSERVATION_KEY", "POLICY_NAMES",
            "SimulatedOperator", "check_task_name", "collect_demonstrations", "composer_env_of",
-           "flatten_observation", "evaluate", "load", "make_env", "make_policy",
-           "observation_keys", "summarise", "task_names"]
+           "evaluation_configs", "flatten_observation", "evaluate", "load", "make_env", "make_policy",
+           "observation_keys", "set_next_config", "summarise", "task_names"]

@@ -1,0 +1,92 @@
+"""Wiring shared by the recipes: the base policy (made on the fly and cached) and the
+demonstrations in the stored layout."""
+
+from __future__ import annotations
+
+import pathlib
+
+from tensordict import TensorDictBase
+
+from reshil import base_policy, demos, keys
+from reshil.buffers import label_demonstrations
+from reshil.config import TrainConfig
+from reshil.train import STORED_KEYS
+
+
+def cache_cell(cache: str | pathlib.Path, task: str, n_demos: int, seed: int) -> pathlib.Path:
+    """Where a made base policy lives: ``CACHE/TASK/{n}demos-seed{seed}/{demos,act.pt}``
+    (``benchmarks/base_policy.py`` uses the same cells)."""
+    return pathlib.Path(cache) / task / f"{n_demos}demos-seed{seed}"
+
+
+def demonstrations(task: str, n_demos: int, seed: int, cache: str | pathlib.Path, *,
+                   progress: bool = True) -> pathlib.Path:
+    """The dataset of ``n_demos`` demonstrations of ``task`` for ``seed``, collected once."""
+    dataset = cache_cell(cache, task, n_demos, seed) / "demos"
+    if not dataset.is_dir():
+        bar = _bar(n_demos, f"demos {task}", "demo", progress)
+        demos.collect(task, episodes=n_demos, seed=seed, out=dataset,
+                      progress=lambda successes, attempts: bar.update(successes - bar.n))
+        bar.close()
+    return dataset
+
+
+def base_checkpoint(task: str, n_demos: int, seed: int, cache: str | pathlib.Path, *,
+                    iterations: int, progress: bool = True) -> pathlib.Path:
+    """An ACT base policy trained on ``demonstrations(...)``, pretrained once and cached."""
+    cell = cache_cell(cache, task, n_demos, seed)
+    path = cell / "act.pt"
+    if path.is_file():
+        made = base_policy.load_checkpoint(path, task=task)
+        if made["config"]["iterations"] != iterations:
+            raise ValueError(f"{path} was pretrained for {made['config']['iterations']} "
+                             f"iterations, not {iterations}; use another base_cache or "
+                             "base_iterations")
+        return path
+    data, metadata = demos.load_dataset(demonstrations(task, n_demos, seed, cache,
+                                                       progress=progress))
+    config = base_policy.ACTConfig(iterations=iterations, seed=seed)
+    bar = _bar(iterations, f"pretrain ACT on {n_demos} demos", "it", progress)
+    checkpoint = base_policy.pretrain(data, metadata, config,
+                                      progress=lambda iteration, loss: bar.update(1))
+    bar.close()
+    return base_policy.save_checkpoint(path, checkpoint)
+
+
+def resolve_base(config: TrainConfig, *, progress: bool = True
+                 ) -> tuple[pathlib.Path, pathlib.Path]:
+    """(base checkpoint, demo dataset) for a run: given, or made and cached."""
+    dataset = demonstrations(config.task, config.n_demos, config.seed, config.base_cache,
+                             progress=progress)
+    if config.base_checkpoint:
+        path = pathlib.Path(config.base_checkpoint)
+        base_policy.load_checkpoint(path, task=config.task)  # fail early, clearly
+        return path, dataset
+    return base_checkpoint(config.task, config.n_demos, config.seed, config.base_cache,
+                           iterations=config.base_iterations, progress=progress), dataset
+
+
+def demo_transitions(dataset: pathlib.Path, base: TensorDictBase) -> TensorDictBase:
+    """The demonstrations in the stored layout: ``action_base`` from the frozen ``base``
+    (run over each episode as online), the demonstrated action as ``action_human`` and as
+    executed ``action``, its residual target ``a - a_base`` as ``action_residual``, and the
+    task's reward as the shaped one (demonstrations have no intervention onsets)."""
+    data, _ = demos.load_dataset(dataset)
+    labelled = label_demonstrations(data.to_tensordict(), base)
+    labelled.set(keys.ACTION_RESIDUAL, labelled.get(keys.ACTION) - labelled.get(keys.ACTION_BASE))
+    labelled.set(("next", keys.REWARD_SHAPED), labelled.get(("next", keys.REWARD)).clone())
+    return labelled.select(*STORED_KEYS)
+
+
+def frozen_base(path: pathlib.Path) -> base_policy.FrozenACTPolicy:
+    return base_policy.FrozenACTPolicy(base_policy.load_checkpoint(path), num_envs=1)
+
+
+def _bar(total: int, desc: str, unit: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, disable=not enabled)
+
+
+__all__ = ["base_checkpoint", "cache_cell", "demo_transitions", "demonstrations",
+           "frozen_base", "resolve_base"]

@@ -1,0 +1,113 @@
+"""Res-HIL (the paper's method): a residual on a frozen ACT base, trained online with
+TD3 + residual penalty + BC on human corrections, intervention-aware reward shaping and
+50/50 demo/online batches, with the (simulated) operator in the loop.
+
+    reshil train res_hil task=peg_in_hole_easy seed=0
+
+The defaults are ``reshil.config.TrainConfig`` (the paper's appendix table). The paper's
+ablation rows are presets over it: a few flags each, see ``PRESETS``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.envs import Compose
+from torchrl.modules import AdditiveGaussianModule
+
+from reshil import base_policy, keys, tasks
+from reshil.buffers import PairedReplayBuffer
+from reshil.config import TrainConfig
+from reshil.loss import TD3BCResidualLoss
+from reshil.networks import make_critic, make_residual_actor
+from reshil.shaping import InterventionRewardShaper, ShapingConfig
+from reshil.train import Setup, TD3Learner, resolve_device, seed_everything
+from reshil.transforms import InterventionTransform, ResidualActionTransform
+
+from .common import demo_transitions, frozen_base, resolve_base
+
+DEFAULTS: dict = {}  # TrainConfig's defaults are this recipe's
+
+# The paper's rows, each a few flags over Res-HIL.
+PRESETS: dict[str, dict] = {
+    "naive_res_hil": {"zero_init": False, "lambda_int": 0.0, "lambda_bc": 0.0},
+    "res_hil_no_zero_init": {"zero_init": False},
+    "res_hil_no_shaping": {"lambda_int": 0.0},
+    "res_hil_no_bc": {"lambda_bc": 0.0},
+}
+
+
+def nobody(observation, proposed_action):
+    """The operator of a run without one: never intervenes (keeps the stored layout)."""
+    return None
+
+
+def exploration_policy(actor: TensorDictModule, config: TrainConfig) -> TensorDictSequential:
+    """The actor, Gaussian noise on its residual, and the residual as the env's ``action``."""
+    modules = [actor]
+    if config.exploration_noise > 0:
+        spec = Bounded(-config.residual_scale, config.residual_scale, shape=(6,))
+        modules.append(AdditiveGaussianModule(
+            spec, sigma_init=config.exploration_noise, sigma_end=config.exploration_noise,
+            annealing_num_steps=1, action_key=keys.ACTION_RESIDUAL))
+    modules.append(TensorDictModule(nn.Identity(), in_keys=[keys.ACTION_RESIDUAL],
+                                    out_keys=[keys.ACTION]))
+    return TensorDictSequential(*modules)
+
+
+def build(config: TrainConfig, *, progress: bool = True) -> Setup:
+    seed_everything(config.seed)
+    device = resolve_device(config.device)
+    base_path, dataset = resolve_base(config, progress=progress)
+
+    # Collection env: the operator looks at clip(a_base + a_res) and may take over.
+    env = tasks.make_env(config.task, seed=config.seed)
+    operator = (tasks.SimulatedOperator(env, seed=config.seed) if config.operator == "sim"
+                else nobody)
+    env.append_transform(Compose(InterventionTransform([operator]),
+                                 ResidualActionTransform(frozen_base(base_path))))
+    eval_env = tasks.make_env(config.task, seed=config.eval_seed)
+    eval_env.append_transform(ResidualActionTransform(frozen_base(base_path)))
+
+    observation_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
+    stats = base_policy.load_checkpoint(base_path)["stats"]  # the demos' statistics
+    normalise = {"observation_loc": stats["observation_mean"],
+                 "observation_scale": stats["observation_std"]}
+    actor = make_residual_actor(observation_dim, 6, hidden=config.hidden_sizes,
+                                scale=config.residual_scale, zero_init=config.zero_init,
+                                **normalise)
+    critic = make_critic(observation_dim, 6, hidden=config.hidden_sizes,
+                         layer_norm=config.critic_layer_norm, **normalise)
+    loss = TD3BCResidualLoss(actor, critic, bounds=(-1.0, 1.0), gamma=config.gamma,
+                             lambda_res=config.lambda_res, lambda_bc=config.lambda_bc,
+                             policy_noise=config.policy_noise,
+                             noise_clip=config.noise_clip).to(device)
+    actor.to(device)
+
+    buffers = PairedReplayBuffer(config.buffer_capacity, demo_fraction=config.demo_fraction)
+    buffers.extend_demos(demo_transitions(dataset, frozen_base(base_path)))
+    shaper = InterventionRewardShaper(ShapingConfig(
+        lambda_int=config.lambda_int, rho=config.shaping_rho,
+        penalised_steps=config.shaping_steps, penalised_onsets=config.shaping_onsets))
+
+    random_states: dict[str, np.random.RandomState] = {
+        "env": tasks.composer_env_of(env).random_state}
+    if config.operator == "sim":
+        random_states["operator"] = operator.random_state
+    return Setup(
+        env=env, policy=exploration_policy(actor, config), actor=actor, eval_env=eval_env,
+        eval_configs=tasks.evaluation_configs(eval_env, config.eval_episodes, config.eval_seed),
+        set_config=lambda c: tasks.set_next_config(eval_env, c),
+        learner=TD3Learner(loss, config), buffers=buffers, shaper=shaper,
+        random_states=random_states, device=device,
+        policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
+                     "base_demonstrations": int(base_policy.load_checkpoint(
+                         base_path)["demonstrations"]),
+                     "observation_dim": int(observation_dim), "action_dim": 6,
+                     "hidden_sizes": list(config.hidden_sizes),
+                     "residual_scale": config.residual_scale})
+
+
+__all__ = ["DEFAULTS", "PRESETS", "build", "exploration_policy", "nobody"]

@@ -1,0 +1,233 @@
+"""The training configuration: one typed schema, its validation, ``key=value`` overrides.
+
+The defaults are the paper's appendix table (SPEC section 4). What the paper leaves open
+(exploration noise, update-to-data ratio, network sizes, residual bound, when learning
+starts, how often to evaluate) is a field here with the reason for its value.
+
+    >>> config = TrainConfig.from_overrides(["lambda_bc=0", "budget_minutes=10"])
+    >>> config.lambda_bc, config.budget_transitions()
+    (0.0, 4200)
+    >>> TrainConfig.from_overrides(["lambda_cb=0"])
+    Traceback (most recent call last):
+    ...
+    ValueError: unknown config key 'lambda_cb' (did you mean lambda_bc?); valid keys: ...
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import typing
+from typing import Any, Literal
+
+TRANSITIONS_PER_MINUTE = 420  # 7 Hz control: the paper counts its budgets in minutes
+
+
+def _field(default: Any, doc: str) -> Any:
+    return dataclasses.field(default=default, metadata={"doc": doc})
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Every knob of a training run. ``reshil train RECIPE --help`` prints these docs."""
+
+    # The task and the run
+    task: str = _field("peg_in_hole_easy", "task name (see `reshil tasks`)")
+    seed: int = _field(0, "seeds networks, exploration, the operator and training episodes")
+    budget_minutes: float = _field(
+        20.0, "budget in simulated minutes at 7 Hz (1 minute = 420 transitions); the paper "
+              "uses 20 for peg-in-hole easy and 45 for the other tasks")
+    budget_transitions_override: int = _field(
+        0, "budget in transitions; when > 0 it replaces budget_minutes")
+    operator: Literal["sim", "none"] = _field(
+        "sim", "who intervenes: the simulated operator, or nobody")
+
+    # The base policy
+    base_checkpoint: str = _field(
+        "", "ACT checkpoint (`reshil pretrain`); empty: collect n_demos demos and pretrain "
+            "one, cached under base_cache by task, seed and n_demos")
+    n_demos: int = _field(20, "demonstrations for the base policy and the demo buffer")
+    base_cache: str = _field("runs/base_policy", "cache folder for made base policies")
+    base_iterations: int = _field(2000, "ACT pretraining iterations when one is made")
+
+    # Networks
+    hidden_sizes: tuple[int, ...] = _field(
+        (256, 256), "hidden layers of the residual actor and of each critic (open in the "
+                    "paper; TD3's sizes)")
+    residual_scale: float = _field(
+        1.0, "a_res = scale * tanh(.): the residual's bound in normalised action units "
+             "(open in the paper; 1.0 lets a correction reach any action from a centred base)")
+    zero_init: bool = _field(True, "zero-initialise the residual's output layer")
+    critic_layer_norm: bool = _field(False, "LayerNorm in the critics (RLPD-style)")
+
+    # TD3 + BC (the paper's appendix table)
+    gamma: float = _field(0.97, "discount")
+    tau: float = _field(0.005, "Polyak coefficient of the target networks")
+    actor_lr: float = _field(3e-4, "actor learning rate (Adam)")
+    critic_lr: float = _field(3e-4, "critic learning rate (Adam)")
+    batch_size: int = _field(64, "batch size of an update")
+    demo_fraction: float = _field(0.5, "share of every batch drawn from the demo buffer")
+    policy_delay: int = _field(2, "critic steps per actor step and target update")
+    policy_noise: float = _field(0.2, "target policy smoothing noise (std)")
+    noise_clip: float = _field(0.5, "target policy smoothing noise clip")
+    lambda_res: float = _field(0.005, "weight of the residual penalty ||a_res||^2")
+    lambda_bc: float = _field(0.4, "weight of the BC term on human corrections (0: no BC)")
+    grad_clip_actor: float = _field(1.0, "gradient-norm clip of the actor")
+    grad_clip_critic: float = _field(10.0, "gradient-norm clip of the critics")
+
+    # Intervention-aware reward shaping
+    lambda_int: float = _field(0.05, "penalty scale before an intervention onset (0: no "
+                                     "shaping)")
+    shaping_rho: float = _field(0.6, "decay of the penalty per step back from the onset")
+    shaping_steps: int = _field(3, "I: autonomous steps penalised before each onset")
+    shaping_onsets: int = _field(2, "K: onsets penalised per episode")
+
+    # Collection and updates
+    exploration_noise: float = _field(
+        0.1, "std of the Gaussian noise on the residual while collecting, in normalised "
+             "action units (0.1 = 1 mm per step; open in the paper)")
+    utd_ratio: float = _field(
+        1.0, "updates per collected transition, the same for every method (open in the "
+             "paper; 1 keeps a 20-minute run within minutes on one core)")
+    frames_per_batch: int = _field(10, "transitions collected between update phases")
+    learning_starts: int = _field(
+        256, "online transitions before the first update (the demo buffer is full from the "
+             "start; this gives the critic some on-policy data first)")
+    buffer_capacity: int = _field(
+        200_000, "rows each replay buffer holds (preallocated in memory on first write)")
+
+    # Evaluation, logging, checkpoints
+    eval_every_minutes: float = _field(
+        2.0, "evaluate (and checkpoint) every this many simulated minutes")
+    eval_episodes: int = _field(50, "fixed evaluation configurations (the paper: 50)")
+    eval_seed: int = _field(0, "fixes the evaluation configurations: the same for every "
+                               "method and repetition")
+    logger: Literal["csv", "tensorboard", "wandb"] = _field(
+        "csv", "TorchRL logger for scalars (metrics.csv is always written)")
+    device: str = _field("auto", "learner device: auto (cuda when present), cpu or cuda")
+    threads: int = _field(1, "torch threads (1: the env and the learner share the cores)")
+
+    def __post_init__(self) -> None:
+        positive = ("budget_minutes", "n_demos", "base_iterations", "batch_size",
+                    "policy_delay", "frames_per_batch", "buffer_capacity",
+                    "eval_every_minutes", "eval_episodes", "threads", "residual_scale",
+                    "actor_lr", "critic_lr", "grad_clip_actor", "grad_clip_critic")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        non_negative = ("budget_transitions_override", "lambda_res", "lambda_bc",
+                        "lambda_int", "policy_noise", "noise_clip", "exploration_noise",
+                        "utd_ratio", "learning_starts", "shaping_steps", "shaping_onsets")
+        for name in non_negative:
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("gamma", "tau"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if not 0 < self.demo_fraction < 1:
+            raise ValueError(f"demo_fraction must be in (0, 1), got {self.demo_fraction!r}")
+        if self.batch_size * self.demo_fraction != int(self.batch_size * self.demo_fraction):
+            raise ValueError(f"batch_size * demo_fraction must be whole, got "
+                             f"{self.batch_size} * {self.demo_fraction}")
+        if not 0 < self.shaping_rho <= 1:
+            raise ValueError(f"shaping_rho must be in (0, 1], got {self.shaping_rho!r}")
+        if not self.hidden_sizes or min(self.hidden_sizes) < 1:
+            raise ValueError(f"hidden_sizes must be positive widths, got {self.hidden_sizes!r}")
+        if self.device not in ("auto", "cpu") and not self.device.startswith("cuda"):
+            raise ValueError(f"device must be auto, cpu or cuda[:N], got {self.device!r}")
+        for name in ("operator", "logger"):
+            choices = typing.get_args(_hints()[name])
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name} must be one of {', '.join(choices)}, got "
+                                 f"{getattr(self, name)!r}")
+
+    def budget_transitions(self) -> int:
+        if self.budget_transitions_override > 0:
+            return self.budget_transitions_override
+        return round(self.budget_minutes * TRANSITIONS_PER_MINUTE)
+
+    def eval_every_transitions(self) -> int:
+        return max(1, round(self.eval_every_minutes * TRANSITIONS_PER_MINUTE))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> TrainConfig:
+        check_keys(values)
+        hints = _hints()
+        return cls(**{name: _coerce(name, hints[name], value) for name, value in values.items()})
+
+    @classmethod
+    def from_overrides(cls, overrides: list[str], base: dict | None = None) -> TrainConfig:
+        """``base`` (a recipe's values) updated by ``key=value`` strings."""
+        values = dict(base or {})
+        for item in overrides:
+            name, sep, raw = item.partition("=")
+            if not sep or not name:
+                raise ValueError(f"expected key=value, got {item!r}")
+            check_keys({name: raw})
+            values[name] = _coerce(name, _hints()[name], raw)
+        return cls.from_dict(values)
+
+    @classmethod
+    def help_text(cls, defaults: dict | None = None) -> str:
+        """One line per key: name, type, default (``defaults`` as a recipe sets them), doc."""
+        config = cls.from_dict(defaults or {})
+        lines = []
+        for field in dataclasses.fields(cls):
+            value = getattr(config, field.name)
+            shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
+            lines.append(f"  {field.name}={shown}\n      {field.metadata['doc']}")
+        return "\n".join(lines)
+
+
+def _hints() -> dict:
+    return typing.get_type_hints(TrainConfig)
+
+
+def check_keys(values: dict) -> None:
+    valid = [field.name for field in dataclasses.fields(TrainConfig)]
+    for name in values:
+        if name not in valid:
+            close = difflib.get_close_matches(name, valid, n=1)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise ValueError(f"unknown config key {name!r}{hint}; valid keys: "
+                             f"{', '.join(valid)}")
+
+
+def _coerce(name: str, hint: Any, value: Any) -> Any:
+    """``value`` (a string from the command line, or a JSON value) as the field's type."""
+    origin = typing.get_origin(hint)
+    try:
+        if hint is bool:
+            if isinstance(value, bool):
+                return value
+            lowered = str(value).lower()
+            if lowered in ("true", "1", "yes"):
+                return True
+            if lowered in ("false", "0", "no"):
+                return False
+            raise ValueError("expected true or false")
+        if hint is int:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError("expected an integer")
+            return int(str(value).replace("_", "")) if isinstance(value, str) else int(value)
+        if hint is float:
+            return float(value)
+        if hint is str:
+            return str(value)
+        if origin is tuple:
+            items = value.split(",") if isinstance(value, str) else list(value)
+            return tuple(int(item) for item in items)
+        if origin is Literal:
+            if value not in typing.get_args(hint):
+                raise ValueError(f"expected one of {', '.join(typing.get_args(hint))}")
+            return value
+    except ValueError as error:
+        raise ValueError(f"bad value for {name}: {value!r} ({error})") from None
+    raise TypeError(f"no parser for {name} of type {hint}")

@@ -1,0 +1,537 @@
+"""The online training loop, its run folder, checkpoints and evaluation.
+
+``train(setup, config, run_dir)`` reads top to bottom in the order it runs: collect a batch
+with TorchRL's collector (exploration noise on the residual, the operator in the loop),
+shape the rewards, store both buffers, update at ``utd_ratio`` (critic step, delayed actor
+step, target update), and at every evaluation point evaluate, log and checkpoint.
+
+What is trained and how it is wired (env, base policy, actor, loss) is a recipe's job
+(``recipes/``); this module only runs it.
+
+The run folder::
+
+    RUN_DIR/config.json        the resolved config, with the recipe's name
+    RUN_DIR/metrics.csv        one row per evaluation point (METRIC_COLUMNS)
+    RUN_DIR/success_rate.png, intervention_ratio.png   against simulated minutes
+    RUN_DIR/policy.pt          the latest policy (base checkpoint path + residual actor)
+    RUN_DIR/checkpoints/LATEST the name of the last complete checkpoint
+    RUN_DIR/checkpoints/NAME/  state.pt (networks, optimisers, targets, counters, RNG
+                               states) and buffers/ (both replay buffers)
+    RUN_DIR/logs/              TorchRL logger output (CSV by default)
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import pathlib
+import random
+import shutil
+import time
+from typing import Callable
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import SoftUpdate
+
+from reshil import keys
+from reshil.buffers import PairedReplayBuffer
+from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
+from reshil.shaping import InterventionRewardShaper, format_transitions
+
+STATE_FORMAT = "reshil-train-1"
+POLICY_FORMAT = "reshil-residual-1"
+CONTROL_HZ = TRANSITIONS_PER_MINUTE / 60
+
+# What both replay buffers hold (they must have the same keys to be sampled together).
+STORED_KEYS = [
+    keys.OBSERVATION, keys.ACTION, keys.ACTION_BASE, keys.ACTION_RESIDUAL, keys.ACTION_HUMAN,
+    keys.INTERVENTION,
+    ("next", keys.OBSERVATION), ("next", keys.ACTION_BASE), ("next", keys.REWARD),
+    ("next", keys.REWARD_SHAPED), ("next", keys.DONE), ("next", keys.TERMINATED),
+]
+
+METRIC_COLUMNS = [
+    "transitions", "simulated_minutes", "wall_s", "updates", "episodes",
+    "success_rate", "mean_cycle_time_s", "intervention_ratio", "intervention_ratio_window",
+    "mean_abs_residual", "loss_qvalue", "loss_actor", "loss_actor_rl",
+    "loss_actor_residual", "loss_actor_bc",
+]
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} asked for, but no CUDA device is available")
+    return device
+
+
+def seed_everything(seed: int) -> None:
+    """Seeds torch, numpy and random: a recipe calls it before building anything, so network
+    initialisation, exploration noise and sampling follow ``seed``."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
+class TD3Learner:
+    """The update of a TD3-family loss: a critic step every update, an actor step and a
+    soft target update every ``policy_delay`` updates, each with its gradient-norm clip.
+
+    The optimisers hold the loss's parameter lists (``convert_to_functional`` copies the
+    critics: optimising the module passed in would train nothing, NOTES.md).
+    """
+
+    def __init__(self, loss, config: TrainConfig) -> None:
+        self.loss = loss
+        self.config = config
+        self.actor_params = list(loss.actor_network_params.values(True, True))
+        self.critic_params = list(loss.qvalue_network_params.values(True, True))
+        self.actor_optimizer = torch.optim.Adam(self.actor_params, lr=config.actor_lr)
+        self.critic_optimizer = torch.optim.Adam(self.critic_params, lr=config.critic_lr)
+        self.target_updater = SoftUpdate(loss, tau=config.tau)
+        self.updates = 0
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        # Critic step: both critics regress on the (shaped) TD target.
+        loss_qvalue, _ = self.loss.value_loss(batch)
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        loss_qvalue.backward()
+        nn.utils.clip_grad_norm_(self.critic_params, self.config.grad_clip_critic)
+        self.critic_optimizer.step()
+        terms = {"loss_qvalue": float(loss_qvalue.detach())}
+        self.updates += 1
+        # Delayed actor step and target update.
+        if self.updates % self.config.policy_delay == 0:
+            loss_actor, metadata = self.loss.actor_loss(batch)
+            self.actor_optimizer.zero_grad(set_to_none=True)
+            loss_actor.backward()
+            nn.utils.clip_grad_norm_(self.actor_params, self.config.grad_clip_actor)
+            self.actor_optimizer.step()
+            self.target_updater.step()
+            terms["loss_actor"] = float(loss_actor.detach())
+            for name in ("loss_actor_rl", "loss_actor_residual", "loss_actor_bc"):
+                terms[name] = float(metadata[name])
+        return terms
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict(), "updates": self.updates,
+                "actor_optimizer": self.actor_optimizer.state_dict(),
+                "critic_optimizer": self.critic_optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.updates = state["updates"]
+
+
+@dataclasses.dataclass
+class Setup:
+    """What a recipe wires for ``train``.
+
+    Attributes:
+      env: the collection env (the residual and intervention transforms inside it).
+      policy: the exploration policy the collector runs (writes ``action``: the residual).
+      actor: the residual actor, evaluated without noise; ``policy`` shares its weights.
+      eval_env: an env with the residual transform and no operator.
+      eval_configs: the fixed evaluation configurations; ``set_config(config)`` pins the
+        next reset of ``eval_env`` to one of them.
+      learner: the update (``TD3Learner``).
+      buffers: the paired replay buffers, demo buffer already filled.
+      shaper: the intervention-aware reward shaping.
+      random_states: numpy generators outside torch (env, operator) a checkpoint saves.
+      policy_file: what ``policy.pt`` holds besides the actor weights (base checkpoint,
+        sizes), so ``reshil eval --policy run:DIR`` can rebuild the policy.
+    """
+
+    env: EnvBase
+    policy: TensorDictModuleBase
+    actor: TensorDictModuleBase
+    eval_env: EnvBase
+    eval_configs: list
+    set_config: Callable[[object], None]
+    learner: TD3Learner
+    buffers: PairedReplayBuffer
+    shaper: InterventionRewardShaper
+    random_states: dict[str, np.random.RandomState]
+    policy_file: dict
+    device: torch.device = torch.device("cpu")
+
+
+# ---------------------------------------------------------------------------- evaluation
+
+def evaluate_actor(setup: Setup, *, residual: bool = True) -> dict:
+    """Success rate, mean cycle time (successes, s at 7 Hz) and mean |a_res| of the actor
+    without exploration noise and without the operator, on ``setup.eval_configs``.
+    ``residual=False`` evaluates the base policy alone (a zero residual)."""
+    env, device = setup.eval_env, setup.device
+
+    def act(td: TensorDictBase) -> TensorDictBase:
+        out = setup.actor(td.to(device)).to("cpu")
+        if not residual:
+            out.set(keys.ACTION_RESIDUAL, torch.zeros_like(out.get(keys.ACTION_RESIDUAL)))
+        out.set(keys.ACTION, out.get(keys.ACTION_RESIDUAL))
+        return out
+
+    successes, cycle_steps, residual_sum, residual_count = 0, [], 0.0, 0
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for config in setup.eval_configs:
+            setup.set_config(config)
+            rollout = env.rollout(max_steps=100_000, policy=act, auto_reset=True,
+                                  break_when_any_done=True)
+            if bool(rollout[-1]["next", "success"]):
+                successes += 1
+                cycle_steps.append(rollout.shape[0])
+            residuals = rollout.get(keys.ACTION_RESIDUAL)
+            residual_sum += float(residuals.abs().sum())
+            residual_count += residuals.numel()
+    return {"success_rate": successes / len(setup.eval_configs),
+            "mean_cycle_time_s": (float(np.mean(cycle_steps)) / CONTROL_HZ
+                                  if cycle_steps else None),
+            "mean_abs_residual": residual_sum / max(residual_count, 1)}
+
+
+# ---------------------------------------------------------------------------- run folder
+
+def _random_state_to_tensors(state: np.random.RandomState) -> dict:
+    name, key, position, has_gauss, cached = state.get_state()
+    return {"name": name, "key": torch.from_numpy(key.astype(np.int64)),
+            "position": int(position), "has_gauss": int(has_gauss), "cached": float(cached)}
+
+
+def _random_state_from_tensors(state: np.random.RandomState, saved: dict) -> None:
+    state.set_state((saved["name"], saved["key"].numpy().astype(np.uint32),
+                     saved["position"], saved["has_gauss"], saved["cached"]))
+
+
+class RunFolder:
+    """The files of one run (see the module docstring)."""
+
+    def __init__(self, path: str | pathlib.Path) -> None:
+        self.path = pathlib.Path(path)
+        self.checkpoints = self.path / "checkpoints"
+        self.metrics = self.path / "metrics.csv"
+
+    def write_config(self, recipe: str, config: TrainConfig, extra: dict) -> None:
+        self.path.mkdir(parents=True, exist_ok=True)
+        payload = {"recipe": recipe, "config": config.to_dict(), **extra}
+        _atomic_write_text(self.path / "config.json", json.dumps(payload, indent=2))
+
+    def read_config(self) -> dict:
+        file = self.path / "config.json"
+        if not file.is_file():
+            raise FileNotFoundError(f"{self.path} is not a run folder: no config.json")
+        return json.loads(file.read_text())
+
+    def read_metrics(self) -> list[dict]:
+        if not self.metrics.is_file():
+            return []
+        with self.metrics.open() as handle:
+            return [{name: _number(value) for name, value in row.items()}
+                    for row in csv.DictReader(handle)]
+
+    def write_metrics(self, rows: list[dict]) -> None:
+        staging = self.metrics.with_name(f".{self.metrics.name}.tmp")
+        with staging.open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=METRIC_COLUMNS)
+            writer.writeheader()
+            for row in rows:
+                writer.writerow({name: "" if row.get(name) is None else row[name]
+                                 for name in METRIC_COLUMNS})
+        os.replace(staging, self.metrics)
+
+    def latest_checkpoint(self) -> pathlib.Path | None:
+        pointer = self.checkpoints / "LATEST"
+        if not pointer.is_file():
+            return None
+        return self.checkpoints / pointer.read_text().strip()
+
+    def save_checkpoint(self, name: str, state: dict, buffers: PairedReplayBuffer,
+                        held: TensorDictBase | None) -> pathlib.Path:
+        """Writes everything to ``checkpoints/NAME`` and then points ``LATEST`` at it: a
+        crash while writing leaves the previous checkpoint the latest, intact."""
+        target = self.checkpoints / name
+        staging = self.checkpoints / f".{name}.tmp-{os.getpid()}"
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        buffers.dumps(staging / "buffers")
+        if held is not None:
+            held.memmap_(staging / "held")
+        torch.save(state, staging / "state.pt")
+        previous = self.latest_checkpoint()
+        shutil.rmtree(target, ignore_errors=True)
+        os.replace(staging, target)
+        _atomic_write_text(self.checkpoints / "LATEST", name)
+        if previous is not None and previous != target:
+            shutil.rmtree(previous, ignore_errors=True)
+        return target
+
+    def load_checkpoint(self) -> tuple[dict, pathlib.Path]:
+        folder = self.latest_checkpoint()
+        if folder is None or not (folder / "state.pt").is_file():
+            raise FileNotFoundError(f"{self.path} holds no complete checkpoint to resume from")
+        state = torch.load(folder / "state.pt", weights_only=True, map_location="cpu")
+        if state.get("format") != STATE_FORMAT:
+            raise ValueError(f"{folder} is not a reshil training checkpoint")
+        return state, folder
+
+    def write_policy(self, policy: dict) -> None:
+        staging = self.path / f".policy.pt.tmp-{os.getpid()}"
+        torch.save(policy, staging)
+        os.replace(staging, self.path / "policy.pt")
+
+    def plot(self, rows: list[dict], *, title: str) -> list[pathlib.Path]:
+        """Success rate and intervention ratio against simulated minutes."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from matplotlib import pyplot
+
+        minutes = [row["simulated_minutes"] for row in rows]
+        paths = []
+        for column, label in (("success_rate", "success rate"),
+                              ("intervention_ratio_window", "intervention ratio")):
+            figure, axes = pyplot.subplots(figsize=(5, 3.2))
+            axes.plot(minutes, [row[column] for row in rows], marker="o", label=title)
+            axes.set_xlabel("training time (simulated minutes at 7 Hz)")
+            axes.set_ylabel(label)
+            axes.set_ylim(-0.02, 1.02)
+            axes.grid(alpha=0.3)
+            axes.legend(loc="best", fontsize=8)
+            figure.tight_layout()
+            path = self.path / f"{column.removesuffix('_window')}.png"
+            figure.savefig(path, dpi=120)
+            pyplot.close(figure)
+            paths.append(path)
+        return paths
+
+
+def _atomic_write_text(path: pathlib.Path, text: str) -> None:
+    staging = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    staging.write_text(text)
+    os.replace(staging, path)
+
+
+def _number(value: str):
+    if value == "":
+        return None
+    try:
+        number = float(value)
+    except ValueError:
+        return value
+    return int(number) if number.is_integer() and "." not in value else number
+
+
+# ---------------------------------------------------------------------------- the loop
+
+@dataclasses.dataclass
+class Counters:
+    """What a run has done so far (saved in checkpoints)."""
+
+    transitions: int = 0
+    human_transitions: int = 0
+    episodes: int = 0
+    next_eval: int = 0
+    window_transitions: int = 0
+    window_human: int = 0
+    wall_s: float = 0.0
+    update_debt: float = 0.0  # fractional updates owed at a non-integer utd_ratio
+
+
+def _mean_terms(terms: list[dict]) -> dict:
+    names = ("loss_qvalue", "loss_actor", "loss_actor_rl", "loss_actor_residual",
+             "loss_actor_bc")
+    return {name: (float(np.mean(values)) if (values := [t[name] for t in terms if name in t])
+                   else None) for name in names}
+
+
+def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
+          recipe: str, resume: bool = False, logger=None,
+          progress: bool = True) -> list[dict]:
+    """Runs (or resumes) a training run into ``run_dir``; returns the metric rows."""
+    from tqdm import tqdm
+
+    folder = RunFolder(run_dir)
+    budget = config.budget_transitions()
+    eval_every = config.eval_every_transitions()
+    counters, rows = Counters(), []
+    if resume:
+        counters, rows = _restore(setup, folder)
+    else:
+        folder.write_config(recipe, config, {"policy_file": setup.policy_file})
+    started = time.perf_counter() - counters.wall_s
+    terms: list[dict] = []
+
+    def evaluate_log_checkpoint() -> None:
+        counters.wall_s = time.perf_counter() - started
+        result = evaluate_actor(setup)
+        row = {"transitions": counters.transitions,
+               "simulated_minutes": counters.transitions / TRANSITIONS_PER_MINUTE,
+               "wall_s": round(counters.wall_s, 1), "updates": setup.learner.updates,
+               "episodes": counters.episodes, **result,
+               "intervention_ratio": counters.human_transitions / max(counters.transitions, 1),
+               "intervention_ratio_window": (counters.window_human
+                                             / max(counters.window_transitions, 1)),
+               **_mean_terms(terms)}
+        rows.append(row)
+        terms.clear()
+        counters.window_transitions = counters.window_human = 0
+        counters.next_eval = counters.transitions + eval_every
+        folder.write_metrics(rows)
+        folder.plot(rows, title=f"{recipe} ({config.task}, seed {config.seed})")
+        if logger is not None:
+            for name, value in row.items():
+                if value is not None:
+                    logger.log_scalar(name, value, step=counters.transitions)
+        _checkpoint(setup, folder, counters)
+        bar.set_postfix(success=f"{row['success_rate']:.0%}",
+                        interventions=f"{row['intervention_ratio_window']:.2f}")
+
+    bar = tqdm(total=budget, initial=counters.transitions, unit="transition",
+               desc=f"{recipe} {config.task} seed {config.seed}", disable=not progress)
+    if not rows:
+        evaluate_log_checkpoint()  # the starting point: the base policy alone (zero init)
+    remaining = budget - counters.transitions
+    if remaining > 0:
+        collector = Collector(setup.env, setup.policy,
+                              frames_per_batch=min(config.frames_per_batch, remaining),
+                              total_frames=remaining, policy_device=setup.device,
+                              env_device="cpu", storing_device="cpu")
+        for batch in collector:
+            # Collect: count what the batch did.
+            batch = batch[: budget - counters.transitions]
+            human = int(batch["next", keys.INTERVENTION].sum())
+            counters.transitions += batch.shape[0]
+            counters.human_transitions += human
+            counters.window_transitions += batch.shape[0]
+            counters.window_human += human
+            counters.episodes += int(batch["next", keys.DONE].sum())
+            bar.update(batch.shape[0])
+            # Store: the stored layout, shaped rewards (held back until final), both buffers.
+            ready = setup.shaper(format_transitions(batch))
+            setup.buffers.extend(ready.select(*STORED_KEYS))
+            # Update at the update-to-data ratio once learning has started.
+            if len(setup.buffers.online) >= config.learning_starts:
+                counters.update_debt += batch.shape[0] * config.utd_ratio
+                while counters.update_debt >= 1:
+                    counters.update_debt -= 1
+                    sample = setup.buffers.sample(config.batch_size).to(setup.device)
+                    terms.append(setup.learner.update(sample))
+                collector.update_policy_weights_()
+            # Evaluate, log and checkpoint at fixed intervals.
+            if counters.transitions >= counters.next_eval or counters.transitions >= budget:
+                evaluate_log_checkpoint()
+            if counters.transitions >= budget:
+                break
+        collector.shutdown()
+    # The run is over: what shaping still held back can no longer be penalised.
+    held = setup.shaper.flush()
+    if held is not None:
+        setup.buffers.extend(held.select(*STORED_KEYS))
+    bar.close()
+    return rows
+
+
+def _checkpoint(setup: Setup, folder: RunFolder, counters: Counters) -> None:
+    state = {
+        "format": STATE_FORMAT,
+        "counters": dataclasses.asdict(counters),
+        "policy": setup.policy.state_dict(),
+        "learner": setup.learner.state_dict(),
+        "rng": {"torch": torch.get_rng_state(),
+                "numpy": _random_state_to_tensors(_global_numpy_state()),
+                "python": random.getstate(),
+                **{name: _random_state_to_tensors(state)
+                   for name, state in setup.random_states.items()}},
+    }
+    folder.save_checkpoint(f"transitions-{counters.transitions:08d}", state, setup.buffers,
+                           setup.shaper.pending())
+    folder.write_policy({**setup.policy_file, "format": POLICY_FORMAT,
+                         "transitions": counters.transitions,
+                         "actor": setup.actor.state_dict()})
+
+
+def _global_numpy_state() -> np.random.RandomState:
+    state = np.random.RandomState()
+    state.set_state(np.random.get_state())
+    return state
+
+
+def _restore(setup: Setup, folder: RunFolder) -> tuple[Counters, list[dict]]:
+    """Networks, optimisers, targets, both buffers, counters and RNG states from the last
+    checkpoint. The episode that was running when the run stopped is cut there: its
+    transitions held back for shaping are stored as they were, and collection restarts
+    with a new episode."""
+    state, checkpoint = folder.load_checkpoint()
+    counters = Counters(**state["counters"])
+    setup.policy.load_state_dict(state["policy"])
+    setup.learner.load_state_dict(state["learner"])
+    setup.buffers.loads(checkpoint / "buffers")
+    if (checkpoint / "held").is_dir():
+        setup.buffers.extend(TensorDict.load_memmap(checkpoint / "held").select(*STORED_KEYS))
+    rng = state["rng"]
+    torch.set_rng_state(rng["torch"])
+    numpy_state = np.random.RandomState()
+    _random_state_from_tensors(numpy_state, rng["numpy"])
+    np.random.set_state(numpy_state.get_state())
+    random.setstate(_as_tuple(rng["python"]))
+    for name, generator in setup.random_states.items():
+        _random_state_from_tensors(generator, rng[name])
+    rows = [row for row in folder.read_metrics() if row["transitions"] <= counters.transitions]
+    return counters, rows
+
+
+def _as_tuple(value):
+    return tuple(_as_tuple(item) for item in value) if isinstance(value, (list, tuple)) \
+        else value
+
+
+# ---------------------------------------------------------------------------- reporting
+
+def make_logger(kind: str, run_dir: str | pathlib.Path, recipe: str):
+    """TorchRL's logger of ``kind`` (csv, tensorboard, wandb) writing under RUN_DIR/logs."""
+    from torchrl.record.loggers import get_logger
+
+    log_dir = pathlib.Path(run_dir) / "logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    return get_logger(kind, logger_name=str(log_dir), experiment_name=recipe)
+
+
+def results_table(setup: Setup, config: TrainConfig, rows: list[dict], *, recipe: str) -> str:
+    """The base policy against the trained run, as a markdown table: success and mean
+    cycle time on the fixed evaluation configurations (no operator, no noise), and the
+    intervention ratio in the first and in the last evaluation window of training."""
+    if config.zero_init:
+        base = rows[0]  # a zero-initialised residual executes a_base exactly
+    else:
+        base = evaluate_actor(setup, residual=False)
+    final = rows[-1]
+    window = f"{config.eval_every_minutes:g} min"
+    first_window = rows[1]["intervention_ratio_window"] if len(rows) > 1 else None
+
+    def cells(row: dict, ratio: float | None, when: str) -> str:
+        cycle = row["mean_cycle_time_s"]
+        shown_ratio = "-" if ratio is None else f"{ratio:.3f} ({when})"
+        return (f"{row['success_rate']:.0%} | {'-' if cycle is None else f'{cycle:.2f}'} | "
+                f"{shown_ratio}")
+
+    demos = setup.policy_file.get("base_demonstrations", "?")
+    minutes = final["simulated_minutes"]
+    return "\n".join([
+        f"| {config.task}, seed {config.seed} | success | cycle time (s) | intervention ratio |",
+        "|---|---|---|---|",
+        f"| ACT-{demos} base | {cells(base, first_window, 'first ' + window)} |",
+        f"| {recipe}, {minutes:g} min | "
+        f"{cells(final, final['intervention_ratio_window'], 'last ' + window)} |",
+    ])

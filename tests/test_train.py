@@ -1,0 +1,169 @@
+"""The training loop end to end on a tiny budget: run folder, resume, atomic checkpoints,
+determinism, ``reshil train`` and ``reshil eval --policy run:DIR``."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+import reshil_recipes
+from reshil import base_policy, cli, demos, train
+from reshil.base_policy import ACTConfig
+from reshil.config import TrainConfig
+
+TINY_ACT = ACTConfig(chunk_size=4, hidden_dim=32, nheads=4, num_encoder_layers=1,
+                     num_decoder_layers=1, latent_dim=8, iterations=5, batch_size=16)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """key=value overrides for a run of 60 transitions, evaluated every 30, on a tiny ACT."""
+    cache = tmp_path_factory.mktemp("cache")
+    dataset = cache / "peg_in_hole_easy" / "2demos-seed0" / "demos"
+    demos.collect("peg_in_hole_easy", episodes=2, seed=0, out=dataset)
+    data, metadata = demos.load_dataset(dataset)
+    path = base_policy.save_checkpoint(cache / "tiny_act.pt",
+                                       base_policy.pretrain(data, metadata, TINY_ACT))
+    return [f"base_checkpoint={path}", "n_demos=2", f"base_cache={cache}",
+            "budget_transitions_override=60", f"eval_every_minutes={30 / 420}",
+            "eval_episodes=2", "learning_starts=16", "hidden_sizes=32,32", "batch_size=16"]
+
+
+def _train(capsys, *argv):
+    code = cli.main(["train", *argv, "--quiet"])
+    return code, capsys.readouterr()
+
+
+def _metrics(run_dir):
+    with (run_dir / "metrics.csv").open() as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_a_tiny_run_writes_the_run_folder(tiny, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    code, out = _train(capsys, "res_hil", *tiny, "--out", str(run_dir))
+    assert code == 0, out.err
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["recipe"] == "res_hil" and saved["config"]["budget_transitions_override"] == 60
+    rows = _metrics(run_dir)
+    assert list(rows[0]) == train.METRIC_COLUMNS
+    assert [int(r["transitions"]) for r in rows] == [0, 30, 60]
+    assert [float(r["simulated_minutes"]) for r in rows] == [0.0, 30 / 420, 60 / 420]
+    assert float(rows[0]["mean_abs_residual"]) == 0.0  # zero init: the base alone
+    # utd 1 from the first batch after which online holds >= 16 rows: batch 2 (20 collected,
+    # 3 held back by the shaping), so batches 2..6 give 50 updates
+    assert int(rows[-1]["updates"]) == 50
+    assert rows[-1]["loss_qvalue"] != "" and rows[0]["loss_qvalue"] == ""
+    for name in ("success_rate.png", "intervention_ratio.png", "policy.pt"):
+        assert (run_dir / name).is_file()
+    assert (run_dir / "success_rate.png").read_bytes()[:4] == b"\x89PNG"
+    assert (run_dir / "checkpoints" / "LATEST").read_text() == "transitions-00000060"
+    assert "| ACT-2 base |" in out.out and "| res_hil, 0.142857 min |" in out.out
+    assert str(run_dir / "success_rate.png") in out.out
+    assert any((run_dir / "logs").rglob("*.csv"))  # TorchRL's CSV logger
+
+    code = cli.main(["eval", "--task", "peg_in_hole_easy", "--policy", f"run:{run_dir}",
+                     "--episodes", "1", "--json", "--quiet"])
+    assert code == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == 1
+
+
+def test_an_existing_run_is_not_overwritten_silently(tiny, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text("{}")
+    with pytest.raises(SystemExit) as stop:
+        _train(capsys, "res_hil", *tiny, "--out", str(run_dir))
+    assert stop.value.code == 2
+    assert "--resume" in capsys.readouterr().err
+
+
+def test_bad_keys_and_recipes_are_clear_cli_errors(capsys):
+    with pytest.raises(SystemExit) as stop:
+        _train(capsys, "res_hil", "lambda_cb=0")
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "unknown config key 'lambda_cb'" in err and "valid keys:" in err
+    with pytest.raises(SystemExit):
+        _train(capsys, "res_hill")
+    assert "recipes: res_hil, naive_res_hil" in capsys.readouterr().err
+
+
+def test_help_lists_recipes_and_keys(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--help"])
+    out = capsys.readouterr().out
+    assert "naive_res_hil" in out and "zero_init=False lambda_int=0.0 lambda_bc=0.0" in out
+    assert "lambda_bc=0.4" in out and "exploration_noise=0.1" in out
+
+
+def test_resume_continues_a_stopped_run(tiny, tmp_path, capsys, monkeypatch):
+    run_dir = tmp_path / "run"
+    original = train._checkpoint
+
+    def stop_after_30(setup, folder, counters):
+        original(setup, folder, counters)
+        if counters.transitions == 30:
+            raise KeyboardInterrupt  # killed right after the checkpoint at 30
+
+    monkeypatch.setattr(train, "_checkpoint", stop_after_30)
+    with pytest.raises(KeyboardInterrupt):
+        _train(capsys, "res_hil", *tiny, "--out", str(run_dir))
+    monkeypatch.setattr(train, "_checkpoint", original)
+    state, _ = train.RunFolder(run_dir).load_checkpoint()
+    assert state["counters"]["transitions"] == 30
+
+    code, out = _train(capsys, "--resume", str(run_dir))
+    assert code == 0, out.err
+    assert [int(r["transitions"]) for r in _metrics(run_dir)] == [0, 30, 60]
+    state, folder = train.RunFolder(run_dir).load_checkpoint()
+    assert state["counters"]["transitions"] == 60
+    assert state["learner"]["updates"] == 50
+    online = json.loads((folder / "buffers" / "online" / "buffer.json").read_text())["rows"]
+    held = len(train.TensorDict.load_memmap(folder / "held")) if (folder / "held").is_dir() \
+        else 0
+    assert online + held == 60  # every transition stored once, across the stop
+
+
+def test_a_crash_while_checkpointing_keeps_the_last_good_one(tiny, tmp_path, monkeypatch):
+    config = TrainConfig.from_overrides(tiny)
+    setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
+    folder = train.RunFolder(tmp_path)
+    train._checkpoint(setup, folder, train.Counters(transitions=10))
+
+    def crash(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", crash)
+    with pytest.raises(OSError):
+        train._checkpoint(setup, folder, train.Counters(transitions=20))
+    monkeypatch.undo()
+    state, checkpoint = folder.load_checkpoint()
+    assert state["counters"]["transitions"] == 10 and checkpoint.name == "transitions-00000010"
+
+
+def test_updates_reach_the_collection_policy(tiny):
+    config = TrainConfig.from_overrides(tiny)
+    setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
+    setup.buffers.extend(setup.buffers.demo.sample(32))  # something online to sample
+    output_layer = setup.actor.module.mlp[-1]
+    assert output_layer.weight.abs().max() == 0  # zero init
+    for _ in range(config.policy_delay):
+        setup.learner.update(setup.buffers.sample(config.batch_size))
+    assert output_layer.weight.abs().max() > 0  # the actor the collector runs has moved
+    policy_actor = setup.policy.module[0].module.mlp[-1]
+    assert policy_actor is output_layer
+
+
+def test_same_seed_runs_give_identical_metrics(tiny, tmp_path, capsys):
+    rows = []
+    for name in ("a", "b"):
+        code, out = _train(capsys, "res_hil", *tiny, "budget_transitions_override=30",
+                           "--out", str(tmp_path / name))
+        assert code == 0, out.err
+        rows.append([{k: v for k, v in r.items() if k != "wall_s"}
+                     for r in _metrics(tmp_path / name)])
+    assert rows[0] == rows[1]
