@@ -19,6 +19,7 @@ import time
 import torch
 
 from reshil import base_policy, demos, tasks
+from reshil_recipes.common import cache_cell
 
 PAPER = {"ACT (20 demos)": {"peg_in_hole_easy": 36, "peg_in_hole_hard": 28},
          "ACT (100 demos)": {"peg_in_hole_easy": 84, "peg_in_hole_hard": 60}}
@@ -26,7 +27,7 @@ PAPER = {"ACT (20 demos)": {"peg_in_hole_easy": 36, "peg_in_hole_hard": 28},
 
 def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: int,
             episodes: int) -> dict:
-    cell = out / task / f"{n_demos}demos-seed{seed}"
+    cell = cache_cell(out, task, n_demos, seed)  # the cells `reshil train` makes and reuses
     result_file = cell / "result.json"
     if result_file.is_file():
         return json.loads(result_file.read_text())

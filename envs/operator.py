@@ -166,6 +166,9 @@ class SimulatedOperator:
             self._pending_reason = reason
         if self._pending_delay is not None:
             if self._pending_delay == 0:
+                if not reason:  # the danger passed while the person was reacting: they
+                    self._pending_delay = None  # see it resolve and keep their hands off
+                    return None
                 return self._take_over(assessment)
             self._pending_delay -= 1
         return None

@@ -3,8 +3,10 @@ demonstrations in the stored layout."""
 
 from __future__ import annotations
 
+import os
 import pathlib
 
+import torch
 from tensordict import TensorDictBase
 
 from reshil import base_policy, demos, keys
@@ -32,7 +34,8 @@ def demonstrations(task: str, n_demos: int, seed: int, cache: str | pathlib.Path
 
 
 def base_checkpoint(task: str, n_demos: int, seed: int, cache: str | pathlib.Path, *,
-                    iterations: int, progress: bool = True) -> pathlib.Path:
+                    iterations: int, progress: bool = True,
+                    threads_for_pretraining: int = os.cpu_count() or 1) -> pathlib.Path:
     """An ACT base policy trained on ``demonstrations(...)``, pretrained once and cached."""
     cell = cache_cell(cache, task, n_demos, seed)
     path = cell / "act.pt"
@@ -47,9 +50,14 @@ def base_checkpoint(task: str, n_demos: int, seed: int, cache: str | pathlib.Pat
                                                        progress=progress))
     config = base_policy.ACTConfig(iterations=iterations, seed=seed)
     bar = _bar(iterations, f"pretrain ACT on {n_demos} demos", "it", progress)
-    checkpoint = base_policy.pretrain(data, metadata, config,
-                                      progress=lambda iteration, loss: bar.update(1))
-    bar.close()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(threads_for_pretraining)  # nothing else runs yet: every core
+    try:
+        checkpoint = base_policy.pretrain(data, metadata, config,
+                                          progress=lambda iteration, loss: bar.update(1))
+    finally:
+        torch.set_num_threads(threads)
+        bar.close()
     return base_policy.save_checkpoint(path, checkpoint)
 
 

@@ -137,6 +137,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     import pathlib
     import warnings
 
+    # TorchRL 0.15 warns on import that its weight updaters are deprecated; nothing to act on
+    warnings.filterwarnings("ignore", category=DeprecationWarning,
+                            message=".*WeightUpdaterBase is deprecated.*")
     import torch
 
     import reshil_recipes
@@ -166,8 +169,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             import shutil
 
             shutil.rmtree(run_dir)
-    torch.set_num_threads(config.threads)
-    warnings.filterwarnings("ignore", category=DeprecationWarning, module="torchrl")
+    torch.set_num_threads(config.threads)  # the env and the learner share the cores
     setup = module.build(config, progress=not args.quiet)
     logger = train.make_logger(config.logger, run_dir, recipe)
     rows = train.train(setup, config, run_dir, recipe=recipe, resume=bool(args.resume),

@@ -59,7 +59,9 @@ class TrainConfig:
         1.0, "a_res = scale * tanh(.): the residual's bound in normalised action units "
              "(open in the paper; 1.0 lets a correction reach any action from a centred base)")
     zero_init: bool = _field(True, "zero-initialise the residual's output layer")
-    critic_layer_norm: bool = _field(False, "LayerNorm in the critics (RLPD-style)")
+    critic_layer_norm: bool = _field(
+        True, "LayerNorm in the critics (RLPD-style; open in the paper: without it the "
+              "critic loss grew again after 4 minutes in our runs, see README)")
 
     # TD3 + BC (the paper's appendix table)
     gamma: float = _field(0.97, "discount")
@@ -85,15 +87,20 @@ class TrainConfig:
 
     # Collection and updates
     exploration_noise: float = _field(
-        0.1, "std of the Gaussian noise on the residual while collecting, in normalised "
-             "action units (0.1 = 1 mm per step; open in the paper)")
+        0.05, "std of the Gaussian noise on the residual while collecting, in normalised "
+              "action units (0.05 = 0.5 mm per step, the hole's clearance per side; open "
+              "in the paper)")
     utd_ratio: float = _field(
-        1.0, "updates per collected transition, the same for every method (open in the "
-             "paper; 1 keeps a 20-minute run within minutes on one core)")
+        4.0, "updates per collected transition, the same for every method (open in the "
+             "paper, whose learner runs in parallel; at 1 the TD3 term drove the residual "
+             "to its bound and success to 0% in our runs, see README)")
     frames_per_batch: int = _field(10, "transitions collected between update phases")
     learning_starts: int = _field(
         256, "online transitions before the first update (the demo buffer is full from the "
              "start; this gives the critic some on-policy data first)")
+    critic_warmup_updates: int = _field(
+        0, "critic-only updates before the first actor step (open in the paper; ResFiT "
+           "warms its critic up first)")
     buffer_capacity: int = _field(
         200_000, "rows each replay buffer holds (preallocated in memory on first write)")
 
@@ -118,7 +125,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         non_negative = ("budget_transitions_override", "lambda_res", "lambda_bc",
                         "lambda_int", "policy_noise", "noise_clip", "exploration_noise",
-                        "utd_ratio", "learning_starts", "shaping_steps", "shaping_onsets")
+                        "utd_ratio", "learning_starts", "shaping_steps", "shaping_onsets",
+                        "critic_warmup_updates")
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")

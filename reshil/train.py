@@ -86,7 +86,8 @@ def seed_everything(seed: int) -> None:
 
 class TD3Learner:
     """The update of a TD3-family loss: a critic step every update, an actor step and a
-    soft target update every ``policy_delay`` updates, each with its gradient-norm clip.
+    soft target update every ``policy_delay`` updates (after ``critic_warmup_updates``
+    critic-only ones), each with its gradient-norm clip.
 
     The optimisers hold the loss's parameter lists (``convert_to_functional`` copies the
     critics: optimising the module passed in would train nothing, NOTES.md).
@@ -111,17 +112,18 @@ class TD3Learner:
         self.critic_optimizer.step()
         terms = {"loss_qvalue": float(loss_qvalue.detach())}
         self.updates += 1
-        # Delayed actor step and target update.
+        # Delayed actor step (after the critic's warm-up) and target update.
         if self.updates % self.config.policy_delay == 0:
-            loss_actor, metadata = self.loss.actor_loss(batch)
-            self.actor_optimizer.zero_grad(set_to_none=True)
-            loss_actor.backward()
-            nn.utils.clip_grad_norm_(self.actor_params, self.config.grad_clip_actor)
-            self.actor_optimizer.step()
+            if self.updates > self.config.critic_warmup_updates:
+                loss_actor, metadata = self.loss.actor_loss(batch)
+                self.actor_optimizer.zero_grad(set_to_none=True)
+                loss_actor.backward()
+                nn.utils.clip_grad_norm_(self.actor_params, self.config.grad_clip_actor)
+                self.actor_optimizer.step()
+                terms["loss_actor"] = float(loss_actor.detach())
+                for name in ("loss_actor_rl", "loss_actor_residual", "loss_actor_bc"):
+                    terms[name] = float(metadata[name])
             self.target_updater.step()
-            terms["loss_actor"] = float(loss_actor.detach())
-            for name in ("loss_actor_rl", "loss_actor_residual", "loss_actor_bc"):
-                terms[name] = float(metadata[name])
         return terms
 
     def state_dict(self) -> dict:
@@ -304,6 +306,9 @@ class RunFolder:
                               ("intervention_ratio_window", "intervention ratio")):
             figure, axes = pyplot.subplots(figsize=(5, 3.2))
             axes.plot(minutes, [row[column] for row in rows], marker="o", label=title)
+            if column == "success_rate":  # the starting level, dashed as the paper's ACT lines
+                axes.axhline(rows[0][column], linestyle="--", color="grey",
+                             label="at the start (the base, with zero init)")
             axes.set_xlabel("training time (simulated minutes at 7 Hz)")
             axes.set_ylabel(label)
             axes.set_ylim(-0.02, 1.02)

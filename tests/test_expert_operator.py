@@ -73,12 +73,20 @@ def test_takeover_waits_the_reaction_delay_and_release_needs_progress():
     safe = Assessment(progress=0.10, dangers=(), committed=False)
     danger = Assessment(progress=0.10, dangers=("force",), committed=False)
     better = Assessment(progress=0.06, dangers=(), committed=False)  # 0.06 <= 0.7 * 0.10
-    operator = _operator_with([safe, danger, safe, safe, safe, safe, better, better],
+    operator = _operator_with([safe, danger, danger, danger, safe, safe, better, better],
                               reaction_delay_steps=(2, 2), min_hold_steps=1)
     controlled = [operator(None, np.zeros(6)) is not None for _ in range(8)]
     # danger seen at step 1; two more policy steps (1, 2); human from step 3 until the
     # progress reaches 70 % of the best so far (step 6), released there.
     assert controlled == [False, False, False, True, True, True, False, False]
+
+
+def test_a_danger_that_passes_during_the_reaction_delay_brings_no_takeover():
+    safe = Assessment(progress=0.10, dangers=(), committed=False)
+    danger = Assessment(progress=0.10, dangers=("misaligned",), committed=False)
+    operator = _operator_with([safe, danger, safe, safe, safe, safe],
+                              reaction_delay_steps=(2, 2), min_hold_steps=1)
+    assert [operator(None, np.zeros(6)) for _ in range(6)] == [None] * 6
 
 
 def test_operator_finishes_an_insertion_it_started():

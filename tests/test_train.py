@@ -29,7 +29,8 @@ def tiny(tmp_path_factory):
                                        base_policy.pretrain(data, metadata, TINY_ACT))
     return [f"base_checkpoint={path}", "n_demos=2", f"base_cache={cache}",
             "budget_transitions_override=60", f"eval_every_minutes={30 / 420}",
-            "eval_episodes=2", "learning_starts=16", "hidden_sizes=32,32", "batch_size=16"]
+            "eval_episodes=2", "learning_starts=16", "hidden_sizes=32,32", "batch_size=16",
+            "utd_ratio=1"]
 
 
 def _train(capsys, *argv):
@@ -97,7 +98,7 @@ def test_help_lists_recipes_and_keys(capsys):
         cli.main(["train", "--help"])
     out = capsys.readouterr().out
     assert "naive_res_hil" in out and "zero_init=False lambda_int=0.0 lambda_bc=0.0" in out
-    assert "lambda_bc=0.4" in out and "exploration_noise=0.1" in out
+    assert "lambda_bc=0.4" in out and "exploration_noise=0.05" in out
 
 
 def test_resume_continues_a_stopped_run(tiny, tmp_path, capsys, monkeypatch):
