@@ -58,9 +58,11 @@ def exploration_policy(actor: TensorDictModule, config: TrainConfig) -> TensorDi
 
 
 def build(config: TrainConfig, *, progress: bool = True) -> Setup:
-    seed_everything(config.seed)
     device = resolve_device(config.device)
     base_path, dataset = resolve_base(config, progress=progress)
+    # Seeded after the base is resolved: making one (pretraining) consumes torch's RNG, and
+    # a run must not depend on whether its base was cached.
+    seed_everything(config.seed)
 
     # Collection env: the operator looks at clip(a_base + a_res) and may take over.
     env = tasks.make_env(config.task, seed=config.seed)

@@ -377,6 +377,7 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
         folder.write_config(recipe, config, {"policy_file": setup.policy_file})
     started = time.perf_counter() - counters.wall_s
     terms: list[dict] = []
+    live = {"success": "-"}  # the progress bar's: last evaluation, and this window's ratio
 
     def evaluate_log_checkpoint() -> None:
         counters.wall_s = time.perf_counter() - started
@@ -400,8 +401,7 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
                 if value is not None:
                     logger.log_scalar(name, value, step=counters.transitions)
         _checkpoint(setup, folder, counters)
-        bar.set_postfix(success=f"{row['success_rate']:.0%}",
-                        interventions=f"{row['intervention_ratio_window']:.2f}")
+        live["success"] = f"{row['success_rate']:.0%}"
 
     bar = tqdm(total=budget, initial=counters.transitions, unit="transition",
                desc=f"{recipe} {config.task} seed {config.seed}", disable=not progress)
@@ -412,7 +412,9 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
         collector = Collector(setup.env, setup.policy,
                               frames_per_batch=min(config.frames_per_batch, remaining),
                               total_frames=remaining, policy_device=setup.device,
-                              env_device="cpu", storing_device="cpu")
+                              env_device="cpu", storing_device="cpu",
+                              # the policy is feed-forward: it needs no InitTracker
+                              auto_register_policy_transforms=False)
         for batch in collector:
             # Collect: count what the batch did.
             batch = batch[: budget - counters.transitions]
@@ -423,6 +425,9 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
             counters.window_human += human
             counters.episodes += int(batch["next", keys.DONE].sum())
             bar.update(batch.shape[0])
+            bar.set_postfix(success=live["success"], interventions=(
+                f"{counters.window_human / max(counters.window_transitions, 1):.2f}"),
+                refresh=False)
             # Store: the stored layout, shaped rewards (held back until final), both buffers.
             ready = setup.shaper(format_transitions(batch))
             setup.buffers.extend(ready.select(*STORED_KEYS))

@@ -66,10 +66,15 @@ def test_a_tiny_run_writes_the_run_folder(tiny, tmp_path, capsys):
     assert str(run_dir / "success_rate.png") in out.out
     assert any((run_dir / "logs").rglob("*.csv"))  # TorchRL's CSV logger
 
+    # The numpy evaluation path of `reshil eval` reproduces the loop's last evaluation: the
+    # same fixed configurations, the same base + residual.
     code = cli.main(["eval", "--task", "peg_in_hole_easy", "--policy", f"run:{run_dir}",
-                     "--episodes", "1", "--json", "--quiet"])
+                     "--episodes", "2", "--seed", "0", "--json", "--quiet"])
     assert code == 0
-    assert json.loads(capsys.readouterr().out)["episodes"] == 1
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["success_rate"] == float(rows[-1]["success_rate"])
+    cycle = rows[-1]["mean_cycle_time_s"]
+    assert summary["mean_cycle_time_s"] == (pytest.approx(float(cycle)) if cycle else None)
 
 
 def test_an_existing_run_is_not_overwritten_silently(tiny, tmp_path, capsys):
