@@ -37,8 +37,12 @@ class OperatorSettings:
 
     force_warning_n: float = 25.0  # half the jam threshold: a person sees the part strain
     near_height_m: float = 0.012  # tip this close above the entrance: "at insertion depth"
-    lateral_tol_m: float = 0.002  # misalignment a person accepts at insertion depth
-    angle_tol_deg: float = 3.0
+    # Misalignment a person accepts at insertion depth: what the chamfer and the compliance
+    # absorb. Driven straight in at full speed from 12 mm above the entrance, the peg went in
+    # 4/4 times at <= 3 mm off axis for every in-hand tilt up to 8 deg, and at most 1/4
+    # times at 10 deg (benchmarks/operator_tolerance.py); 6 deg keeps a margin to that edge.
+    lateral_tol_m: float = 0.003
+    angle_tol_deg: float = 6.0
     region_radius_m: float = 0.06  # task region: tip within this of the hole axis ...
     region_height_m: float = 0.11  # ... and at most this far above the entrance
     departure_m: float = 0.015  # progress this much worse than its best since release
