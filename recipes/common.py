@@ -86,8 +86,9 @@ def demo_transitions(dataset: pathlib.Path, base: TensorDictBase) -> TensorDictB
     return labelled.select(*STORED_KEYS)
 
 
-def frozen_base(path: pathlib.Path) -> base_policy.FrozenACTPolicy:
-    return base_policy.FrozenACTPolicy(base_policy.load_checkpoint(path), num_envs=1)
+def frozen_base(checkpoint: dict) -> base_policy.FrozenACTPolicy:
+    """A frozen copy of the base for one env (each env keeps its own chunk state)."""
+    return base_policy.FrozenACTPolicy(checkpoint, num_envs=1)
 
 
 def _bar(total: int, desc: str, unit: str, enabled: bool):

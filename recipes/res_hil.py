@@ -60,6 +60,7 @@ def exploration_policy(actor: TensorDictModule, config: TrainConfig) -> TensorDi
 def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     device = resolve_device(config.device)
     base_path, dataset = resolve_base(config, progress=progress)
+    base = base_policy.load_checkpoint(base_path)  # once: each frozen copy is built from it
     # Seeded after the base is resolved: making one (pretraining) consumes torch's RNG, and
     # a run must not depend on whether its base was cached.
     seed_everything(config.seed)
@@ -69,14 +70,13 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     operator = (tasks.SimulatedOperator(env, seed=config.seed) if config.operator == "sim"
                 else nobody)
     env.append_transform(Compose(InterventionTransform([operator]),
-                                 ResidualActionTransform(frozen_base(base_path))))
+                                 ResidualActionTransform(frozen_base(base))))
     eval_env = tasks.make_env(config.task, seed=config.eval_seed)
-    eval_env.append_transform(ResidualActionTransform(frozen_base(base_path)))
+    eval_env.append_transform(ResidualActionTransform(frozen_base(base)))
 
     observation_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
-    stats = base_policy.load_checkpoint(base_path)["stats"]  # the demos' statistics
-    normalise = {"observation_loc": stats["observation_mean"],
-                 "observation_scale": stats["observation_std"]}
+    normalise = {"observation_loc": base["stats"]["observation_mean"],  # the demos' statistics
+                 "observation_scale": base["stats"]["observation_std"]}
     actor = make_residual_actor(observation_dim, 6, hidden=config.hidden_sizes,
                                 scale=config.residual_scale, zero_init=config.zero_init,
                                 **normalise)
@@ -89,7 +89,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     actor.to(device)
 
     buffers = PairedReplayBuffer(config.buffer_capacity, demo_fraction=config.demo_fraction)
-    buffers.extend_demos(demo_transitions(dataset, frozen_base(base_path)))
+    buffers.extend_demos(demo_transitions(dataset, frozen_base(base)))
     shaper = InterventionRewardShaper(ShapingConfig(
         lambda_int=config.lambda_int, rho=config.shaping_rho,
         penalised_steps=config.shaping_steps, penalised_onsets=config.shaping_onsets))
@@ -105,8 +105,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
         learner=TD3Learner(loss, config), buffers=buffers, shaper=shaper,
         random_states=random_states, device=device,
         policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
-                     "base_demonstrations": int(base_policy.load_checkpoint(
-                         base_path)["demonstrations"]),
+                     "base_demonstrations": int(base["demonstrations"]),
                      "observation_dim": int(observation_dim), "action_dim": 6,
                      "hidden_sizes": list(config.hidden_sizes),
                      "residual_scale": config.residual_scale})

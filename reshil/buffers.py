@@ -114,10 +114,11 @@ class PairedReplayBuffer:
         for name in ("online", "demo"):
             if not (path / name / "buffer.json").is_file():
                 raise FileNotFoundError(f"no {name} buffer under {path}")
+        capacity = self.online.storage.max_size
         for name in ("online", "demo"):
             folder = path / name
             info = json.loads((folder / "buffer.json").read_text())
-            buffer = _buffer(self.online.storage.max_size)
+            buffer = _buffer(capacity)
             if info["rows"]:
                 buffer.extend(TensorDict.load_memmap(folder / "rows").to_tensordict())
                 buffer.writer._cursor = info["cursor"]
