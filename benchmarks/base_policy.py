@@ -3,7 +3,10 @@
 mean over seeds, for each registered task.
 
     python benchmarks/base_policy.py --out runs/base_policy            # 3 seeds, all tasks
-    python benchmarks/base_policy.py --tasks peg_in_hole_easy --seeds 0 --iterations 500
+    python benchmarks/base_policy.py --tasks peg_in_hole_easy --seeds 0 --iterations-per-demo 25
+
+Pretraining runs 100 iterations per demonstration by default (2000 for ACT-20, 10,000 for
+ACT-100): the same number of passes over the data.
 
 Demonstrations and checkpoints are cached under --out, so an interrupted run resumes.
 """
@@ -30,7 +33,11 @@ def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: i
     cell = cache_cell(out, task, n_demos, seed)  # the cells `reshil train` makes and reuses
     result_file = cell / "result.json"
     if result_file.is_file():
-        return json.loads(result_file.read_text())
+        result = json.loads(result_file.read_text())
+        if result["iterations"] != iterations:
+            raise SystemExit(f"{cell} holds a base pretrained for {result['iterations']} "
+                             f"iterations, not {iterations}: pass another --out")
+        return result
     cell.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     dataset = cell / "demos"
@@ -58,7 +65,9 @@ def main() -> None:
     parser.add_argument("--out", default="runs/base_policy", help="cache and results folder")
     parser.add_argument("--tasks", nargs="+", default=tasks.task_names())
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--iterations", type=int, default=base_policy.ACTConfig().iterations)
+    parser.add_argument("--iterations-per-demo", type=int,
+                        default=base_policy.ITERATIONS_PER_DEMO,
+                        help="pretraining iterations per demonstration (default: %(default)s)")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation configurations")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
@@ -67,7 +76,8 @@ def main() -> None:
     rows = {}
     for label, n_demos in (("ACT (20 demos)", 20), ("ACT (100 demos)", 100)):
         for task in args.tasks:
-            results = [run_one(task, n_demos, seed, out, args.iterations, args.episodes)
+            iterations = base_policy.scaled_iterations(n_demos, args.iterations_per_demo)
+            results = [run_one(task, n_demos, seed, out, iterations, args.episodes)
                        for seed in args.seeds]
             rates = [100 * r["success_rate"] for r in results]
             rows.setdefault(label, {})[task] = (statistics.mean(rates), min(rates), max(rates))

@@ -11,11 +11,13 @@
 
 from __future__ import annotations
 
+import difflib
 from types import ModuleType
 
-from . import res_hil
+from . import act, hil_serl, res_hil, resfit
 
-RECIPES: dict[str, ModuleType] = {"res_hil": res_hil}
+RECIPES: dict[str, ModuleType] = {"res_hil": res_hil, "act": act, "resfit": resfit,
+                                  "hil_serl": hil_serl}
 
 
 def _presets() -> dict[str, tuple[ModuleType, dict]]:
@@ -27,7 +29,9 @@ def _presets() -> dict[str, tuple[ModuleType, dict]]:
 
 
 def recipe_names() -> list[str]:
-    return [*RECIPES, *_presets()]
+    """Each recipe, followed by its presets."""
+    return [name for recipe, module in RECIPES.items()
+            for name in (recipe, *getattr(module, "PRESETS", {}))]
 
 
 def resolve(name: str) -> tuple[ModuleType, dict]:
@@ -37,4 +41,6 @@ def resolve(name: str) -> tuple[ModuleType, dict]:
     presets = _presets()
     if name in presets:
         return presets[name]
-    raise ValueError(f"unknown recipe {name!r}; recipes: {', '.join(recipe_names())}")
+    close = difflib.get_close_matches(name, recipe_names(), n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    raise ValueError(f"unknown recipe {name!r}{hint}; recipes: {', '.join(recipe_names())}")

@@ -44,7 +44,7 @@ def base_checkpoint(task: str, n_demos: int, seed: int, cache: str | pathlib.Pat
         if made["config"]["iterations"] != iterations:
             raise ValueError(f"{path} was pretrained for {made['config']['iterations']} "
                              f"iterations, not {iterations}; use another base_cache or "
-                             "base_iterations")
+                             "base_iterations_per_demo")
         return path
     data, metadata = demos.load_dataset(demonstrations(task, n_demos, seed, cache,
                                                        progress=progress))
@@ -71,7 +71,9 @@ def resolve_base(config: TrainConfig, *, progress: bool = True
         base_policy.load_checkpoint(path, task=config.task)  # fail early, clearly
         return path, dataset
     return base_checkpoint(config.task, config.n_demos, config.seed, config.base_cache,
-                           iterations=config.base_iterations, progress=progress), dataset
+                           iterations=base_policy.scaled_iterations(
+                               config.n_demos, config.base_iterations_per_demo),
+                           progress=progress), dataset
 
 
 def demo_transitions(dataset: pathlib.Path, base: TensorDictBase) -> TensorDictBase:
@@ -83,6 +85,7 @@ def demo_transitions(dataset: pathlib.Path, base: TensorDictBase) -> TensorDictB
     labelled = label_demonstrations(data.to_tensordict(), base)
     labelled.set(keys.ACTION_RESIDUAL, labelled.get(keys.ACTION) - labelled.get(keys.ACTION_BASE))
     labelled.set(("next", keys.REWARD_SHAPED), labelled.get(("next", keys.REWARD)).clone())
+    labelled.set(keys.STEPS_TO_NEXT_OBS, torch.ones(*labelled.shape, 1, dtype=torch.long))
     return labelled.select(*STORED_KEYS)
 
 

@@ -22,6 +22,7 @@ from reshil.buffers import PairedReplayBuffer
 from reshil.config import TrainConfig
 from reshil.loss import TD3BCResidualLoss
 from reshil.networks import make_critic, make_residual_actor
+from reshil.nstep import NStepStream, n_step_transitions
 from reshil.shaping import InterventionRewardShaper, ShapingConfig
 from reshil.train import Setup, TD3Learner, resolve_device, seed_everything
 from reshil.transforms import InterventionTransform, ResidualActionTransform
@@ -89,7 +90,10 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     actor.to(device)
 
     buffers = PairedReplayBuffer(config.buffer_capacity, demo_fraction=config.demo_fraction)
-    buffers.extend_demos(demo_transitions(dataset, frozen_base(base)))
+    demos = demo_transitions(dataset, frozen_base(base))
+    if config.n_step > 1:
+        demos, _ = n_step_transitions(demos, config.n_step, config.gamma)
+    buffers.extend_demos(demos)
     shaper = InterventionRewardShaper(ShapingConfig(
         lambda_int=config.lambda_int, rho=config.shaping_rho,
         penalised_steps=config.shaping_steps, penalised_onsets=config.shaping_onsets))
@@ -103,6 +107,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
         eval_configs=tasks.evaluation_configs(eval_env, config.eval_episodes, config.eval_seed),
         set_config=lambda c: tasks.set_next_config(eval_env, c),
         learner=TD3Learner(loss, config), buffers=buffers, shaper=shaper,
+        n_step=NStepStream(config.n_step, config.gamma) if config.n_step > 1 else None,
         random_states=random_states, device=device,
         policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
                      "base_demonstrations": int(base["demonstrations"]),

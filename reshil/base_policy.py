@@ -27,6 +27,17 @@ from reshil import keys
 
 CHECKPOINT_FORMAT = "reshil-act-1"
 STD_FLOOR = 1e-3  # normalisation: features that barely vary in the demos stay finite
+# Pretraining length scales with the data: the same number of passes over 20 or 100 demos
+# (~170 epochs of batch-64 rows). A fixed 2000 iterations left ACT-100 at ~34 epochs,
+# under-trained: 42% against 84% with 10,000 iterations (easy, seed 0; README).
+ITERATIONS_PER_DEMO = 100
+
+
+def scaled_iterations(n_demos: int, per_demo: int = ITERATIONS_PER_DEMO) -> int:
+    """Pretraining iterations for a dataset of ``n_demos`` demonstrations."""
+    if n_demos < 1 or per_demo < 1:
+        raise ValueError(f"n_demos and per_demo must be >= 1, got {n_demos} and {per_demo}")
+    return n_demos * per_demo
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +57,7 @@ class ACTConfig:
     lr: float = 1e-4
     weight_decay: float = 1e-4
     batch_size: int = 64
-    iterations: int = 2000
+    iterations: int = 2000  # scaled_iterations(20); callers scale it with the data
     temporal_ensemble_k: float = 0.01  # ACT's exp(-k i) weights, oldest prediction first
     seed: int = 0
 
@@ -231,4 +242,30 @@ class FrozenACTPolicy(TensorDictModuleBase):
         action = torch.stack(actions) * self.action_std + self.action_mean
         tensordict.set(keys.ACTION_BASE,
                        action.reshape(*observation.shape[:-1], -1).to(observation.dtype))
+        return tensordict
+
+
+class ZeroBasePolicy(TensorDictModuleBase):
+    """A base policy that always proposes 0: with it the residual is the whole action
+    (``clip(0 + a_res)``), so full-policy methods (HIL-SERL) run through the same
+    transforms, buffers and stored layout as the residual ones.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> ZeroBasePolicy(6)(TensorDict(observation=torch.randn(2, 5), batch_size=[2]))[
+        ...     "action_base"].abs().sum().item()
+        0.0
+    """
+
+    def __init__(self, action_dim: int) -> None:
+        super().__init__()
+        self.action_dim = action_dim
+        self.in_keys = [keys.OBSERVATION]
+        self.out_keys = [keys.ACTION_BASE]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get(keys.OBSERVATION)
+        tensordict.set(keys.ACTION_BASE, observation.new_zeros(
+            *observation.shape[:-1], self.action_dim))
         return tensordict

@@ -112,7 +112,8 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     if metadata["task"] != args.task:
         raise ValueError(f"{args.demos} holds demonstrations of {metadata['task']!r}, "
                          f"not {args.task!r}")
-    config = base_policy.ACTConfig(iterations=args.iterations, seed=args.seed,
+    iterations = args.iterations or base_policy.scaled_iterations(metadata["episodes"])
+    config = base_policy.ACTConfig(iterations=iterations, seed=args.seed,
                                    chunk_size=args.chunk_size, hidden_dim=args.hidden_dim)
     threads = torch.get_num_threads()
     torch.set_num_threads(args.threads)
@@ -287,8 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
     pretrain_parser.add_argument("--demos", required=True, help="dataset directory")
     pretrain_parser.add_argument("--out", required=True, help="checkpoint file to write")
     defaults = ACT_DEFAULTS
-    pretrain_parser.add_argument("--iterations", type=int, default=defaults.iterations,
-                                 help=f"training iterations (default: {defaults.iterations})")
+    pretrain_parser.add_argument(
+        "--iterations", type=int, default=None,
+        help="training iterations (default: 100 per demonstration, e.g. 2000 for 20 demos)")
     pretrain_parser.add_argument("--chunk-size", type=int, default=defaults.chunk_size,
                                  help=f"actions per chunk (default: {defaults.chunk_size})")
     pretrain_parser.add_argument("--hidden-dim", type=int, default=defaults.hidden_dim,

@@ -49,7 +49,9 @@ class TrainConfig:
             "one, cached under base_cache by task, seed and n_demos")
     n_demos: int = _field(20, "demonstrations for the base policy and the demo buffer")
     base_cache: str = _field("runs/base_policy", "cache folder for made base policies")
-    base_iterations: int = _field(2000, "ACT pretraining iterations when one is made")
+    base_iterations_per_demo: int = _field(
+        100, "ACT pretraining iterations per demonstration when one is made (the same "
+             "~170 epochs for 20 or 100 demos)")
 
     # Networks
     hidden_sizes: tuple[int, ...] = _field(
@@ -77,6 +79,14 @@ class TrainConfig:
     lambda_bc: float = _field(0.4, "weight of the BC term on human corrections (0: no BC)")
     grad_clip_actor: float = _field(1.0, "gradient-norm clip of the actor")
     grad_clip_critic: float = _field(10.0, "gradient-norm clip of the critics")
+    n_step: int = _field(1, "n-step returns in the critic target (1: TD(0); ResFiT: 3)")
+
+    # SAC (the hil_serl recipe; HIL-SERL's values)
+    alpha_init: float = _field(0.01, "SAC's initial temperature")
+    target_entropy_per_dim: float = _field(
+        -0.5, "SAC's target entropy per action dimension (-3 for the 6-D action)")
+    backup_entropy: bool = _field(
+        False, "include the entropy term in SAC's TD target (HIL-SERL: no)")
 
     # Intervention-aware reward shaping
     lambda_int: float = _field(0.05, "penalty scale before an intervention onset (0: no "
@@ -116,10 +126,11 @@ class TrainConfig:
     threads: int = _field(1, "torch threads (1: the env and the learner share the cores)")
 
     def __post_init__(self) -> None:
-        positive = ("budget_minutes", "n_demos", "base_iterations", "batch_size",
+        positive = ("budget_minutes", "n_demos", "base_iterations_per_demo", "batch_size",
                     "policy_delay", "frames_per_batch", "buffer_capacity",
                     "eval_every_minutes", "eval_episodes", "threads", "residual_scale",
-                    "actor_lr", "critic_lr", "grad_clip_actor", "grad_clip_critic")
+                    "actor_lr", "critic_lr", "grad_clip_actor", "grad_clip_critic",
+                    "n_step", "alpha_init")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")

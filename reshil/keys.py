@@ -8,6 +8,8 @@ Stored transitions (what the replay buffers hold and ``TD3BCResidualLoss`` reads
 - ``action_human``: the operator's (or demonstrator's) action, zeros where there is none;
 - ``intervention``: True where ``action_human`` was executed (every demonstration row too);
 - ``next/reward`` (the task's) and ``next/reward_shaped`` (with the intervention penalty);
+- ``steps_to_next_obs``: how many steps ``next`` is ahead (1; n for n-step returns,
+  ``reshil.nstep``), TorchRL's key, read by its TD(0) estimator;
 - ``is_demo``: set by ``PairedReplayBuffer.sample``: True for rows from the demo buffer.
 
 While collecting, the environment step reports what it executed under ``next``
@@ -30,5 +32,6 @@ REWARD_SHAPED = "reward_shaped"
 DONE = "done"
 TERMINATED = "terminated"
 IS_DEMO = "is_demo"
+STEPS_TO_NEXT_OBS = "steps_to_next_obs"  # TorchRL's name (MultiStep, value estimators)
 STATE_ACTION_VALUE = "state_action_value"
 ENV_INDEX = "env_index"  # which sub-env a row belongs to, for stateful base policies

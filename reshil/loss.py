@@ -1,4 +1,5 @@
-"""TD3 + residual penalty + masked BC: the Res-HIL loss (SPEC section 4.5)."""
+"""TD3 + residual penalty + masked BC: the Res-HIL loss (SPEC section 4.5); and SAC with
+HIL-SERL's target (no entropy term in the backup) for the full-policy baseline."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import dataclasses
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
-from torchrl.objectives import TD3Loss, ValueEstimators
+from torchrl.objectives import SACLoss, TD3Loss, ValueEstimators
 
 from reshil import keys
 
@@ -190,3 +191,45 @@ class TD3BCResidualLoss(TD3Loss):
             state_action_value_actor=actor["state_action_value_actor"].mean(),
             pred_value=value["pred_value"].mean(), target_value=value["target_value"].mean(),
             next_state_value=value["next_state_value"].mean())
+
+
+class SACLossNoEntropyBackup(SACLoss):
+    """TorchRL's ``SACLoss`` (v2, no value network) with the entropy term left out of the TD
+    target when ``backup_entropy=False``: ``y = r + gamma (1 - d) min_i Q'_i(o', a')``,
+    ``a' ~ pi(o')`` (HIL-SERL's and SERL's ``backup_entropy=False``). The actor and
+    temperature losses are SAC's. Written here because ``SACLoss`` always backs the
+    entropy up; with ``backup_entropy=True`` this is ``SACLoss`` unchanged.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from reshil.networks import make_critic, make_gaussian_actor
+        >>> actor = make_gaussian_actor(3, 2, action_key="action")
+        >>> loss = SACLossNoEntropyBackup(actor, make_critic(3, 2), target_entropy=-1.0)
+        >>> n = 4
+        >>> batch = TensorDict({"observation": torch.randn(n, 3), "action": torch.zeros(n, 2),
+        ...     "next": TensorDict({"observation": torch.randn(n, 3),
+        ...                         "reward": torch.zeros(n, 1),
+        ...                         "done": torch.ones(n, 1, dtype=torch.bool),
+        ...                         "terminated": torch.ones(n, 1, dtype=torch.bool)}, [n])},
+        ...     batch_size=[n])
+        >>> sorted(loss(batch).keys())
+        ['alpha', 'entropy', 'loss_actor', 'loss_alpha', 'loss_qvalue']
+    """
+
+    def __init__(self, *args, backup_entropy: bool = False, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.backup_entropy = backup_entropy
+        self._in_target = False
+
+    @property
+    def _alpha(self):
+        alpha = super()._alpha
+        return torch.zeros_like(alpha) if self._in_target else alpha
+
+    def _compute_target_v2(self, tensordict) -> torch.Tensor:
+        self._in_target = not self.backup_entropy
+        try:
+            return super()._compute_target_v2(tensordict)
+        finally:
+            self._in_target = False

@@ -7,7 +7,8 @@ from typing import Sequence
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.modules import MLP, ValueOperator
+from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal, \
+    ValueOperator
 
 from reshil import keys
 
@@ -76,11 +77,12 @@ class CriticMLP(nn.Module):
 
     def __init__(self, observation_dim: int, action_dim: int, *, hidden: Sequence[int],
                  layer_norm: bool, observation_loc: torch.Tensor | None = None,
-                 observation_scale: torch.Tensor | None = None) -> None:
+                 observation_scale: torch.Tensor | None = None,
+                 activation: type[nn.Module] = nn.ReLU) -> None:
         super().__init__()
         self.normalise = _normaliser(observation_dim, observation_loc, observation_scale)
         self.mlp = MLP(in_features=observation_dim + action_dim, out_features=1,
-                       num_cells=list(hidden), activation_class=nn.ReLU,
+                       num_cells=list(hidden), activation_class=activation,
                        norm_class=nn.LayerNorm if layer_norm else None,
                        norm_kwargs=[{"normalized_shape": width} for width in hidden]
                        if layer_norm else None)
@@ -116,7 +118,8 @@ def make_residual_actor(observation_dim: int, action_dim: int, *,
 def make_critic(observation_dim: int, action_dim: int, *,
                 hidden: Sequence[int] = (256, 256), layer_norm: bool = False,
                 observation_loc: torch.Tensor | None = None,
-                observation_scale: torch.Tensor | None = None) -> ValueOperator:
+                observation_scale: torch.Tensor | None = None,
+                activation: type[nn.Module] = nn.ReLU) -> ValueOperator:
     """Q(o, a) on the executed ``action``: writes ``state_action_value``.
 
     ``layer_norm`` adds LayerNorm after each hidden layer (RLPD-style critics, HIL-SERL);
@@ -133,5 +136,37 @@ def make_critic(observation_dim: int, action_dim: int, *,
     """
     return ValueOperator(
         CriticMLP(observation_dim, action_dim, hidden=hidden, layer_norm=layer_norm,
-                  observation_loc=observation_loc, observation_scale=observation_scale),
+                  observation_loc=observation_loc, observation_scale=observation_scale,
+                  activation=activation),
         in_keys=[keys.OBSERVATION, keys.ACTION])
+
+
+def make_gaussian_actor(observation_dim: int, action_dim: int, *,
+                        hidden: Sequence[int] = (256, 256),
+                        activation: type[nn.Module] = nn.Tanh, layer_norm: bool = True,
+                        observation_loc: torch.Tensor | None = None,
+                        observation_scale: torch.Tensor | None = None,
+                        action_key=keys.ACTION_RESIDUAL) -> ProbabilisticActor:
+    """A tanh-squashed Gaussian policy on the observation alone (SAC's, for full-policy RL
+    with no base): ``loc, scale = MLP(normalise(o))``, ``scale = exp(.)`` floored at 1e-5,
+    action in [-1, 1], written to ``action_key``. The defaults are HIL-SERL's policy
+    network (256x256, tanh, LayerNorm).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> actor = make_gaussian_actor(4, 2)
+        >>> out = actor(TensorDict(observation=torch.randn(5, 4), batch_size=[5]))
+        >>> bool(out["action_residual"].abs().max() <= 1)
+        True
+    """
+    mlp = MLP(in_features=observation_dim, out_features=2 * action_dim, num_cells=list(hidden),
+              activation_class=activation, norm_class=nn.LayerNorm if layer_norm else None,
+              norm_kwargs=[{"normalized_shape": width} for width in hidden]
+              if layer_norm else None)
+    net = nn.Sequential(_normaliser(observation_dim, observation_loc, observation_scale), mlp,
+                        NormalParamExtractor(scale_mapping="exp", scale_lb=1e-5))
+    module = TensorDictModule(net, in_keys=[keys.OBSERVATION], out_keys=["loc", "scale"])
+    return ProbabilisticActor(module, in_keys=["loc", "scale"], out_keys=[action_key],
+                              distribution_class=TanhNormal,
+                              distribution_kwargs={"low": -1.0, "high": 1.0})

@@ -190,6 +190,7 @@ def format_transitions(batch: TensorDictBase) -> TensorDictBase:
     for key in (keys.INTERVENTION, keys.ACTION_HUMAN, keys.RESIDUAL_NAN):
         if key in nxt.keys():
             out.set(key, nxt.pop(key))
+    out.set(keys.STEPS_TO_NEXT_OBS, torch.ones(*out.shape, 1, dtype=torch.long))
     return out
 
 

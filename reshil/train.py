@@ -45,6 +45,7 @@ from torchrl.objectives import SoftUpdate
 from reshil import keys
 from reshil.buffers import PairedReplayBuffer
 from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
+from reshil.nstep import NStepStream
 from reshil.shaping import InterventionRewardShaper, format_transitions
 
 STATE_FORMAT = "reshil-train-1"
@@ -54,7 +55,7 @@ CONTROL_HZ = TRANSITIONS_PER_MINUTE / 60
 # What both replay buffers hold (they must have the same keys to be sampled together).
 STORED_KEYS = [
     keys.OBSERVATION, keys.ACTION, keys.ACTION_BASE, keys.ACTION_RESIDUAL, keys.ACTION_HUMAN,
-    keys.INTERVENTION,
+    keys.INTERVENTION, keys.STEPS_TO_NEXT_OBS,
     ("next", keys.OBSERVATION), ("next", keys.ACTION_BASE), ("next", keys.REWARD),
     ("next", keys.REWARD_SHAPED), ("next", keys.DONE), ("next", keys.TERMINATED),
 ]
@@ -63,8 +64,10 @@ METRIC_COLUMNS = [
     "transitions", "simulated_minutes", "wall_s", "updates", "episodes",
     "success_rate", "mean_cycle_time_s", "intervention_ratio", "intervention_ratio_window",
     "mean_abs_residual", "loss_qvalue", "loss_actor", "loss_actor_rl",
-    "loss_actor_residual", "loss_actor_bc",
+    "loss_actor_residual", "loss_actor_bc", "loss_alpha", "alpha",
 ]
+LOSS_TERMS = ("loss_qvalue", "loss_actor", "loss_actor_rl", "loss_actor_residual",
+              "loss_actor_bc", "loss_alpha", "alpha")
 
 
 def resolve_device(name: str) -> torch.device:
@@ -138,6 +141,62 @@ class TD3Learner:
         self.updates = state["updates"]
 
 
+class SACLearner:
+    """The update of a SAC loss (``reshil.loss.SACLossNoEntropyBackup``): a critic step and
+    a soft target update every update, an actor and a temperature step every
+    ``policy_delay`` updates (HIL-SERL's critic-to-actor ratio), each network with its
+    gradient-norm clip; same interface as ``TD3Learner``."""
+
+    def __init__(self, loss, config: TrainConfig) -> None:
+        self.loss = loss
+        self.config = config
+        self.actor_params = list(loss.actor_network_params.values(True, True))
+        self.critic_params = list(loss.qvalue_network_params.values(True, True))
+        self.actor_optimizer = torch.optim.Adam(self.actor_params, lr=config.actor_lr)
+        self.critic_optimizer = torch.optim.Adam(self.critic_params, lr=config.critic_lr)
+        self.alpha_optimizer = torch.optim.Adam([loss.log_alpha], lr=config.actor_lr)
+        self.target_updater = SoftUpdate(loss, tau=config.tau)
+        self.updates = 0
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        loss_qvalue, _ = self.loss.qvalue_v2_loss(batch)
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        loss_qvalue.backward()
+        nn.utils.clip_grad_norm_(self.critic_params, self.config.grad_clip_critic)
+        self.critic_optimizer.step()
+        self.target_updater.step()
+        terms = {"loss_qvalue": float(loss_qvalue.detach())}
+        self.updates += 1
+        if self.updates % self.config.policy_delay == 0 and \
+                self.updates > self.config.critic_warmup_updates:
+            loss_actor, metadata = self.loss.actor_loss(batch)
+            self.actor_optimizer.zero_grad(set_to_none=True)
+            loss_actor.backward()
+            nn.utils.clip_grad_norm_(self.actor_params, self.config.grad_clip_actor)
+            self.actor_optimizer.step()
+            loss_alpha = self.loss.alpha_loss(metadata["log_prob"]).mean()
+            self.alpha_optimizer.zero_grad(set_to_none=True)
+            loss_alpha.backward()
+            self.alpha_optimizer.step()
+            terms.update(loss_actor=float(loss_actor.detach()),
+                         loss_alpha=float(loss_alpha.detach()),
+                         alpha=float(self.loss.log_alpha.detach().exp()))
+        return terms
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict(), "updates": self.updates,
+                "actor_optimizer": self.actor_optimizer.state_dict(),
+                "critic_optimizer": self.critic_optimizer.state_dict(),
+                "alpha_optimizer": self.alpha_optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        self.updates = state["updates"]
+
+
 @dataclasses.dataclass
 class Setup:
     """What a recipe wires for ``train``.
@@ -149,9 +208,11 @@ class Setup:
       eval_env: an env with the residual transform and no operator.
       eval_configs: the fixed evaluation configurations; ``set_config(config)`` pins the
         next reset of ``eval_env`` to one of them.
-      learner: the update (``TD3Learner``).
+      learner: the update (``TD3Learner``, ``SACLearner``); None for a frozen policy,
+        which ``train`` only evaluates (the ``act`` recipe).
       buffers: the paired replay buffers, demo buffer already filled.
       shaper: the intervention-aware reward shaping.
+      n_step: n-step returns after shaping (``reshil.nstep``), or None for TD(0).
       random_states: numpy generators outside torch (env, operator) a checkpoint saves.
       policy_file: what ``policy.pt`` holds besides the actor weights (base checkpoint,
         sizes), so ``reshil eval --policy run:DIR`` can rebuild the policy.
@@ -163,12 +224,24 @@ class Setup:
     eval_env: EnvBase
     eval_configs: list
     set_config: Callable[[object], None]
-    learner: TD3Learner
-    buffers: PairedReplayBuffer
-    shaper: InterventionRewardShaper
+    learner: TD3Learner | SACLearner | None
+    buffers: PairedReplayBuffer | None
+    shaper: InterventionRewardShaper | None
     random_states: dict[str, np.random.RandomState]
     policy_file: dict
     device: torch.device = torch.device("cpu")
+    n_step: NStepStream | None = None
+
+    def held_rows(self) -> TensorDictBase | None:
+        """What the storing stages hold back right now, in the stored layout (windows cut
+        here): saved with a checkpoint."""
+        held = self.shaper.pending()
+        return held if self.n_step is None else self.n_step.pending(held)
+
+    def flush(self) -> TensorDictBase | None:
+        """Releases what the storing stages hold (the stream has ended)."""
+        held = self.shaper.flush()
+        return held if self.n_step is None else self.n_step.flush(held)
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -304,11 +377,12 @@ class RunFolder:
         paths = []
         for column, label in (("success_rate", "success rate"),
                               ("intervention_ratio_window", "intervention ratio")):
+            values = [np.nan if row.get(column) is None else row[column] for row in rows]
             figure, axes = pyplot.subplots(figsize=(5, 3.2))
-            axes.plot(minutes, [row[column] for row in rows], marker="o", label=title)
+            axes.plot(minutes, values, marker="o", label=title)
             if column == "success_rate":  # the starting level, dashed as the paper's ACT lines
                 axes.axhline(rows[0][column], linestyle="--", color="grey",
-                             label="at the start (the base, with zero init)")
+                             label="at the start of training")
             axes.set_xlabel("training time (simulated minutes at 7 Hz)")
             axes.set_ylabel(label)
             axes.set_ylim(-0.02, 1.02)
@@ -355,10 +429,8 @@ class Counters:
 
 
 def _mean_terms(terms: list[dict]) -> dict:
-    names = ("loss_qvalue", "loss_actor", "loss_actor_rl", "loss_actor_residual",
-             "loss_actor_bc")
     return {name: (float(np.mean(values)) if (values := [t[name] for t in terms if name in t])
-                   else None) for name in names}
+                   else None) for name in LOSS_TERMS}
 
 
 def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
@@ -368,6 +440,8 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
     from tqdm import tqdm
 
     folder = RunFolder(run_dir)
+    if setup.learner is None:
+        return _evaluate_frozen(setup, config, folder, recipe=recipe, logger=logger)
     budget = config.budget_transitions()
     eval_every = config.eval_every_transitions()
     counters, rows = Counters(), []
@@ -430,6 +504,8 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
                 refresh=False)
             # Store: the stored layout, shaped rewards (held back until final), both buffers.
             ready = setup.shaper(format_transitions(batch))
+            if setup.n_step is not None:
+                ready = setup.n_step(ready)
             setup.buffers.extend(ready.select(*STORED_KEYS))
             # Update at the update-to-data ratio once learning has started.
             if len(setup.buffers.online) >= config.learning_starts:
@@ -446,10 +522,31 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
                 break
         collector.shutdown()
     # The run is over: what shaping still held back can no longer be penalised.
-    held = setup.shaper.flush()
+    held = setup.flush()
     if held is not None:
         setup.buffers.extend(held.select(*STORED_KEYS))
     bar.close()
+    return rows
+
+
+def _evaluate_frozen(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
+                     logger=None) -> list[dict]:
+    """A frozen policy on the training schedule. Nothing is collected or learned, and its
+    evaluation is deterministic (fixed configurations, no noise, no operator), so it is
+    evaluated once and that result is the row of every evaluation point."""
+    folder.write_config(recipe, config, {"policy_file": setup.policy_file})
+    result = evaluate_actor(setup)
+    every, budget = config.eval_every_transitions(), config.budget_transitions()
+    points = sorted({*range(0, budget, every), budget})
+    rows = [{"transitions": t, "simulated_minutes": t / TRANSITIONS_PER_MINUTE,
+             "wall_s": 0.0, "updates": 0, "episodes": 0, **result} for t in points]
+    folder.write_metrics(rows)
+    folder.plot(rows, title=f"{recipe} ({config.task}, seed {config.seed})")
+    if logger is not None:
+        for row in rows:
+            for name in ("success_rate", "mean_cycle_time_s"):
+                if row[name] is not None:
+                    logger.log_scalar(name, row[name], step=row["transitions"])
     return rows
 
 
@@ -466,7 +563,7 @@ def _checkpoint(setup: Setup, folder: RunFolder, counters: Counters) -> None:
                    for name, state in setup.random_states.items()}},
     }
     folder.save_checkpoint(f"transitions-{counters.transitions:08d}", state, setup.buffers,
-                           setup.shaper.pending())
+                           setup.held_rows())
     folder.write_policy({**setup.policy_file, "format": POLICY_FORMAT,
                          "transitions": counters.transitions,
                          "actor": setup.actor.state_dict()})
@@ -522,11 +619,20 @@ def results_table(setup: Setup, config: TrainConfig, rows: list[dict], *, recipe
     """The base policy against the trained run, as a markdown table: success and mean
     cycle time on the fixed evaluation configurations (no operator, no noise), and the
     intervention ratio in the first and in the last evaluation window of training."""
-    if config.zero_init:
-        base = rows[0]  # a zero-initialised residual executes a_base exactly
-    else:
-        base = evaluate_actor(setup, residual=False)
+    demos = setup.policy_file.get("base_demonstrations")
     final = rows[-1]
+    if setup.learner is None:  # a frozen policy: nothing was trained
+        cycle = final["mean_cycle_time_s"]
+        return "\n".join([
+            f"| {config.task}, seed {config.seed} | success | cycle time (s) |", "|---|---|---|",
+            f"| {recipe} (frozen, ACT-{demos}) | {final['success_rate']:.0%} | "
+            f"{'-' if cycle is None else f'{cycle:.2f}'} |"])
+    if demos is None:
+        base, base_label = rows[0], "at the start (no base policy)"
+    elif config.zero_init:
+        base, base_label = rows[0], f"ACT-{demos} base"  # zero init executes a_base exactly
+    else:
+        base, base_label = evaluate_actor(setup, residual=False), f"ACT-{demos} base"
     window = f"{config.eval_every_minutes:g} min"
     first_window = rows[1]["intervention_ratio_window"] if len(rows) > 1 else None
 
@@ -536,12 +642,11 @@ def results_table(setup: Setup, config: TrainConfig, rows: list[dict], *, recipe
         return (f"{row['success_rate']:.0%} | {'-' if cycle is None else f'{cycle:.2f}'} | "
                 f"{shown_ratio}")
 
-    demos = setup.policy_file.get("base_demonstrations", "?")
     minutes = final["simulated_minutes"]
     return "\n".join([
         f"| {config.task}, seed {config.seed} | success | cycle time (s) | intervention ratio |",
         "|---|---|---|---|",
-        f"| ACT-{demos} base | {cells(base, first_window, 'first ' + window)} |",
+        f"| {base_label} | {cells(base, first_window, 'first ' + window)} |",
         f"| {recipe}, {minutes:g} min | "
         f"{cells(final, final['intervention_ratio_window'], 'last ' + window)} |",
     ])

@@ -75,5 +75,6 @@ def test_presets_are_a_few_flags_over_res_hil():
     assert reshil_recipes.resolve("res_hil_no_zero_init")[1] == {"zero_init": False}
     assert reshil_recipes.resolve("res_hil_no_shaping")[1] == {"lambda_int": 0.0}
     assert reshil_recipes.resolve("res_hil_no_bc")[1] == {"lambda_bc": 0.0}
-    with pytest.raises(ValueError, match="unknown recipe 'res_hill'; recipes: res_hil"):
+    with pytest.raises(ValueError, match=r"unknown recipe 'res_hill' \(did you mean "
+                                         r"'res_hil'\?\); recipes: res_hil, naive_res_hil"):
         reshil_recipes.resolve("res_hill")

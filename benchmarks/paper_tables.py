@@ -1,0 +1,377 @@
+"""The paper's comparisons in simulation: a grid of tasks x methods x seeds, run with
+``reshil train``, then its tables (success after 10 minutes, final success, cycle time, the
+component ablation) as markdown and its figures (success and intervention ratio against
+simulated minutes, one line per method, the ACT-20/100 levels dashed).
+
+    python benchmarks/paper_tables.py --grid ablation                    # easy, 4 variants
+    python benchmarks/paper_tables.py --grid methods --tasks peg_in_hole_easy peg_in_hole_hard
+    python benchmarks/paper_tables.py --grid methods --tables-only        # from what is there
+
+Each run writes its own folder, OUT/TASK/METHOD/seed-S (``reshil train``'s run folder:
+metrics.csv is the run's CSV, run.log its output). A grid resumes: finished runs are
+skipped, runs with a checkpoint continue with ``--resume``, the rest start. Runs go to a
+pool of ``--workers`` worker processes on this machine (one ``reshil train`` process each,
+one torch thread each), or, with ``--ray ADDRESS`` (``--ray local`` starts one), to Ray
+tasks of one CPU each; the OUT folder must then be on a filesystem every node sees.
+
+Budgets are ``reshil train``'s defaults (SPEC section 5): 20 simulated minutes on
+peg-in-hole easy, 45 on the other tasks; the "after 10 minutes" table reads the evaluation
+at 10 minutes of the same runs. Key=value overrides after ``--`` go to every run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import dataclasses
+import json
+import os
+import pathlib
+import statistics
+import sys
+import time
+
+from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
+from reshil.grid import execute
+from reshil.train import RunFolder
+
+LABELS = {
+    "act": "ACT (20 demos)", "act_100": "ACT (100 demos)", "hil_serl": "HIL-SERL",
+    "resfit": "ResFiT (100 demos)", "naive_res_hil": "Naive Res-HIL", "res_hil": "Res-HIL",
+    "res_hil_no_zero_init": "w/o zero initialization",
+    "res_hil_no_shaping": "w/o reward shaping", "res_hil_no_bc": "w/o BC loss",
+}
+GRIDS = {
+    "methods": ["act", "act_100", "hil_serl", "resfit", "naive_res_hil", "res_hil"],
+    "ablation": ["res_hil", "res_hil_no_zero_init", "res_hil_no_shaping", "res_hil_no_bc"],
+}
+FROZEN = ("act", "act_100")  # evaluated, not trained: dashed levels in the figures
+CONVERGED = 0.95  # "time to convergence": the first evaluation at or above this success
+
+# The paper's numbers (its Tables I-III and the ablation table), percent and seconds.
+PAPER = {
+    "after_10": {"hil_serl": {"peg_in_hole_easy": 90, "peg_in_hole_hard": 30},
+                 "resfit": {"peg_in_hole_easy": 0, "peg_in_hole_hard": 0},
+                 "naive_res_hil": {"peg_in_hole_easy": 12, "peg_in_hole_hard": 0},
+                 "res_hil": {"peg_in_hole_easy": 100, "peg_in_hole_hard": 64}},
+    "final": {"act": {"peg_in_hole_easy": 36, "peg_in_hole_hard": 28},
+              "act_100": {"peg_in_hole_easy": 84, "peg_in_hole_hard": 60},
+              "hil_serl": {"peg_in_hole_easy": 100, "peg_in_hole_hard": 94},
+              "resfit": {"peg_in_hole_easy": 4, "peg_in_hole_hard": 0},
+              "naive_res_hil": {"peg_in_hole_easy": 24, "peg_in_hole_hard": 12},
+              "res_hil": {"peg_in_hole_easy": 100, "peg_in_hole_hard": 96}},
+    "cycle": {"act": {"peg_in_hole_easy": 6.37, "peg_in_hole_hard": 8.17},
+              "act_100": {"peg_in_hole_easy": 2.88, "peg_in_hole_hard": 5.70},
+              "hil_serl": {"peg_in_hole_easy": 2.21, "peg_in_hole_hard": 2.65},
+              "res_hil": {"peg_in_hole_easy": 2.67, "peg_in_hole_hard": 3.40}},
+    # (success %, minutes to convergence; None: not converged in the paper's 30 minutes)
+    "ablation": {"res_hil": (100, 8), "res_hil_no_zero_init": (100, 16),
+                 "res_hil_no_shaping": (92, None), "res_hil_no_bc": (20, None)},
+}
+
+
+# ---------------------------------------------------------------------------- the grid
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    task: str
+    method: str
+    seed: int
+
+    def folder(self, out: pathlib.Path) -> pathlib.Path:
+        return out / self.task / self.method / f"seed-{self.seed}"
+
+
+def status(run_dir: pathlib.Path) -> str:
+    """``done`` (metrics reach the budget), ``partial`` (a checkpoint to resume from) or
+    ``missing``."""
+    folder = RunFolder(run_dir)
+    try:
+        saved = folder.read_config()
+    except FileNotFoundError:
+        return "missing"
+    rows = folder.read_metrics()
+    budget = TrainConfig.from_dict(saved["config"]).budget_transitions()
+    if rows and rows[-1]["transitions"] >= budget:
+        return "done"
+    return "partial" if folder.latest_checkpoint() is not None else "missing"
+
+
+def command(run: Run, out: pathlib.Path, overrides: list[str]) -> list[str]:
+    """The ``reshil train`` command line that makes (or continues) ``run``."""
+    run_dir = run.folder(out)
+    train = [sys.executable, "-m", "reshil.cli", "train"]
+    if status(run_dir) == "partial":
+        return [*train, "--resume", str(run_dir), "--quiet"]
+    return [*train, run.method, f"task={run.task}", f"seed={run.seed}", "threads=1",
+            *overrides, "--out", str(run_dir), "--overwrite", "--quiet"]
+
+
+def run_grid(runs: list[Run], out: pathlib.Path, overrides: list[str], *, workers: int,
+             ray_address: str | None = None, progress: bool = True) -> dict[Run, dict]:
+    """Runs what is missing of ``runs`` (skips finished ones, resumes partial ones)."""
+    todo = [run for run in runs if status(run.folder(out)) != "done"]
+    skipped = len(runs) - len(todo)
+    if skipped:
+        print(f"{skipped} of {len(runs)} runs already finished: skipped")
+    jobs = {run: (command(run, out, overrides), str(run.folder(out) / "run.log"))
+            for run in todo}
+    results: dict[Run, dict] = {}
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(todo), desc="grid", unit="run", disable=not progress)
+    if ray_address is not None:
+        import ray  # optional: pip install "reshil[ray]"
+
+        ray.init(address=None if ray_address == "local" else ray_address,
+                 ignore_reinit_error=True)
+        remote = ray.remote(num_cpus=1)(execute)
+        pending = {remote.remote(*job): run for run, job in jobs.items()}
+        while pending:
+            finished, _ = ray.wait(list(pending), num_returns=1)
+            run = pending.pop(finished[0])
+            results[run] = ray.get(finished[0])
+            bar.update(1)
+    else:
+        # Each run is its own `reshil train` process; threads only wait on them.
+        with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(execute, *job): run for run, job in jobs.items()}
+            for future in concurrent.futures.as_completed(futures):
+                results[futures[future]] = future.result()
+                bar.update(1)
+    bar.close()
+    failed = [run for run, result in results.items() if result["returncode"] != 0]
+    for run in failed:
+        print(f"FAILED: {run} (see {run.folder(out) / 'run.log'})", file=sys.stderr)
+    return results
+
+
+# ---------------------------------------------------------------------------- tables
+
+def load(out: pathlib.Path, tasks: list[str], methods: list[str],
+         seeds: list[int]) -> dict[tuple[str, str], list[list[dict]]]:
+    """The metric rows of every finished run, by (task, method), one list per seed."""
+    found: dict[tuple[str, str], list[list[dict]]] = {}
+    for task in tasks:
+        for method in methods:
+            for seed in seeds:
+                run_dir = Run(task, method, seed).folder(out)
+                if status(run_dir) == "done":
+                    found.setdefault((task, method), []).append(
+                        RunFolder(run_dir).read_metrics())
+    return found
+
+
+def at_minutes(rows: list[dict], minutes: float) -> dict | None:
+    """The evaluation at ``minutes`` simulated minutes (None if the run has none there)."""
+    target = round(minutes * TRANSITIONS_PER_MINUTE)
+    return next((row for row in rows if row["transitions"] == target), None)
+
+
+def mean_curve(runs: list[list[dict]], column: str) -> list[tuple[float, float]]:
+    """(minutes, mean over seeds) at the evaluation points every seed has."""
+    points = set.intersection(*[{row["transitions"] for row in rows} for rows in runs]) \
+        if runs else set()
+    curve = []
+    for transitions in sorted(points):
+        values = [next(r[column] for r in rows if r["transitions"] == transitions)
+                  for rows in runs]
+        values = [v for v in values if v is not None]
+        if values:
+            curve.append((transitions / TRANSITIONS_PER_MINUTE, statistics.mean(values)))
+    return curve
+
+
+def _cell(values: list[float | None], *, percent: bool, paper=None) -> str:
+    present = [v for v in values if v is not None]
+    if not present:
+        shown = "-"
+    elif percent:
+        scaled = [100 * v for v in present]
+        shown = f"{statistics.mean(scaled):.0f}"
+        if len(scaled) > 1:
+            shown += f" ({min(scaled):.0f}-{max(scaled):.0f})"
+    else:
+        shown = f"{statistics.mean(present):.2f}"
+    if paper is not None:
+        shown += f" [paper {paper}]"
+    return shown
+
+
+def _table(title: str, tasks: list[str], methods: list[str], value, paper_key: str | None,
+           *, percent: bool = True) -> str:
+    lines = [f"**{title}**", "", "| Method | " + " | ".join(tasks) + " |",
+             "|---|" + "---|" * len(tasks)]
+    for method in methods:
+        cells = []
+        for task in tasks:
+            values = value(task, method)
+            paper = PAPER.get(paper_key, {}).get(method, {}).get(task) if paper_key else None
+            cells.append(_cell(values, percent=percent, paper=paper) if values is not None
+                         else "not run")
+        lines.append(f"| {LABELS.get(method, method)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def tables(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
+           methods: list[str]) -> str:
+    """The paper's tables as markdown: mean over seeds (min-max), the paper's in brackets."""
+    def pick(task, method, select):
+        runs = data.get((task, method))
+        return [select(rows) for rows in runs] if runs else None
+
+    def success_10(task, method):
+        rows = pick(task, method, lambda r: at_minutes(r, 10.0))
+        return None if rows is None else [None if r is None else r["success_rate"] for r in rows]
+
+    def success_final(task, method):
+        rows = pick(task, method, lambda r: r[-1])
+        return None if rows is None else [r["success_rate"] for r in rows]
+
+    def cycle(task, method):
+        rows = pick(task, method, lambda r: r[-1])
+        return None if rows is None else [r["mean_cycle_time_s"] for r in rows]
+
+    trained = [m for m in methods if m not in FROZEN]
+    parts = [
+        _table("Success after 10 simulated minutes (%)", tasks, trained, success_10,
+               "after_10"),
+        _table("Final success (%); ACT without online fine-tuning", tasks, methods,
+               success_final, "final"),
+        _table("Cycle time of successful episodes (s), final evaluation", tasks, methods,
+               cycle, "cycle", percent=False),
+    ]
+    return "\n\n".join(parts)
+
+
+def convergence_minutes(runs: list[list[dict]]) -> float | None:
+    """The first evaluation at which the seed-mean success reaches 95%, in minutes."""
+    return next((minutes for minutes, success in mean_curve(runs, "success_rate")
+                 if success >= CONVERGED), None)
+
+
+def ablation_table(data: dict[tuple[str, str], list[list[dict]]], task: str,
+                   variants: list[str]) -> str:
+    lines = [f"**Component ablation on {task}**", "",
+             "| Variant | Final success (%) | Time to convergence (>= 95%) | Paper |",
+             "|---|---|---|---|"]
+    for variant in variants:
+        runs = data.get((task, variant))
+        paper_success, paper_time = PAPER["ablation"].get(variant, (None, None))
+        paper = "-" if paper_success is None else \
+            f"{paper_success}, {f'{paper_time}m' if paper_time else '>30m (not converged)'}"
+        if not runs:
+            lines.append(f"| {LABELS.get(variant, variant)} | not run | not run | {paper} |")
+            continue
+        budget = runs[0][-1]["simulated_minutes"]
+        minutes = convergence_minutes(runs)
+        shown = f"{minutes:g}m" if minutes is not None else f">{budget:g}m (not converged)"
+        final = _cell([rows[-1]["success_rate"] for rows in runs], percent=True)
+        lines.append(f"| {LABELS.get(variant, variant)} | {final} | {shown} | {paper} |")
+    return "\n".join(lines)
+
+
+def figures(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
+            methods: list[str], folder: pathlib.Path) -> list[pathlib.Path]:
+    """Success rate and intervention ratio against simulated minutes, per task."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for task in tasks:
+        for column, label in (("success_rate", "success rate"),
+                              ("intervention_ratio_window", "intervention ratio")):
+            figure, axes = pyplot.subplots(figsize=(6, 3.6))
+            drawn = False
+            for method in methods:
+                runs = data.get((task, method))
+                if not runs:
+                    continue
+                curve = mean_curve(runs, column)
+                if not curve:
+                    continue
+                if method in FROZEN:
+                    if column == "success_rate":
+                        axes.axhline(curve[0][1], linestyle="--", color="grey" if
+                                     method == "act" else "black", label=LABELS[method])
+                        drawn = True
+                    continue
+                axes.plot(*zip(*curve), marker="o", markersize=3,
+                          label=LABELS.get(method, method))
+                drawn = True
+            if not drawn:
+                pyplot.close(figure)
+                continue
+            axes.set_xlabel("training time (simulated minutes at 7 Hz)")
+            axes.set_ylabel(f"{label} (mean of seeds)")
+            axes.set_ylim(-0.02, 1.02)
+            axes.set_title(task)
+            axes.grid(alpha=0.3)
+            axes.legend(loc="best", fontsize=7)
+            figure.tight_layout()
+            path = folder / f"{task}-{column.removesuffix('_window')}.png"
+            figure.savefig(path, dpi=120)
+            pyplot.close(figure)
+            paths.append(path)
+    return paths
+
+
+# ---------------------------------------------------------------------------- main
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    overrides = argv[argv.index("--") + 1:] if "--" in argv else []
+    argv = argv[:argv.index("--")] if "--" in argv else argv
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--grid", choices=sorted(GRIDS), default="methods",
+                        help="which methods: the paper's comparison or the ablation")
+    parser.add_argument("--methods", nargs="+", help="override the grid's methods")
+    parser.add_argument("--tasks", nargs="+", help="tasks (default: peg_in_hole_easy; "
+                        "both peg tasks for --grid methods)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--out", default="runs/paper", help="grid folder (default: %(default)s)")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                        help="runs at a time on this machine (default: the cores, %(default)s)")
+    parser.add_argument("--ray", metavar="ADDRESS",
+                        help="run each run as a Ray task: a cluster address, or 'local'")
+    parser.add_argument("--tables-only", action="store_true",
+                        help="build the tables and figures from the finished runs; run nothing")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+
+    methods = args.methods or GRIDS[args.grid]
+    tasks = args.tasks or (["peg_in_hole_easy", "peg_in_hole_hard"] if args.grid == "methods"
+                           else ["peg_in_hole_easy"])
+    out = pathlib.Path(args.out)
+    if not args.tables_only:
+        runs = [Run(task, method, seed) for task in tasks for method in methods
+                for seed in args.seeds]
+        start = time.perf_counter()
+        results = run_grid(runs, out, overrides, workers=args.workers, ray_address=args.ray,
+                           progress=not args.quiet)
+        wall = time.perf_counter() - start
+        print(f"grid: {len(results)} runs in {wall / 60:.1f} min wall "
+              f"({args.workers if args.ray is None else 'ray'} workers)")
+        if any(result["returncode"] != 0 for result in results.values()):
+            return 1
+    data = load(out, tasks, methods, args.seeds)
+    if args.grid == "ablation" and not args.methods:
+        text = "\n\n".join(ablation_table(data, task, methods) for task in tasks)
+    else:
+        text = tables(data, tasks, methods)
+    (out / f"tables-{args.grid}.md").parent.mkdir(parents=True, exist_ok=True)
+    (out / f"tables-{args.grid}.md").write_text(text + "\n")
+    paths = figures(data, tasks, methods, out / "figures" / args.grid)
+    print(text)
+    print(f"\ntables: {out / f'tables-{args.grid}.md'}")
+    for path in paths:
+        print(f"figure: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,43 @@
+"""ACT alone (the paper's "ACT (20 demos)" and "ACT (100 demos)" rows): the frozen base
+policy, evaluated on the training schedule with nothing trained, so its level can be drawn
+beside the online methods.
+
+    reshil train act task=peg_in_hole_easy seed=0            # ACT-20
+    reshil train act_100 task=peg_in_hole_easy seed=0        # ACT-100
+
+The base is the one ``res_hil`` (ACT-20) and ``resfit`` (ACT-100) start from: the same
+cached cell for the same task, seed and ``n_demos``.
+"""
+
+from __future__ import annotations
+
+from reshil import base_policy, keys, tasks
+from reshil.config import TrainConfig
+from reshil.networks import make_residual_actor
+from reshil.train import Setup
+from reshil.transforms import ResidualActionTransform
+
+from .common import frozen_base, resolve_base
+
+DEFAULTS: dict = {"operator": "none"}
+PRESETS: dict[str, dict] = {"act_100": {"n_demos": 100}}
+
+
+def build(config: TrainConfig, *, progress: bool = True) -> Setup:
+    base_path, _ = resolve_base(config, progress=progress)
+    base = base_policy.load_checkpoint(base_path)
+    eval_env = tasks.make_env(config.task, seed=config.eval_seed)
+    eval_env.append_transform(ResidualActionTransform(frozen_base(base)))
+    observation_dim = eval_env.observation_spec[keys.OBSERVATION].shape[-1]
+    # A zero residual: the evaluation executes a_base exactly.
+    actor = make_residual_actor(observation_dim, 6, hidden=(1,), zero_init=True)
+    return Setup(
+        env=eval_env, policy=actor, actor=actor, eval_env=eval_env,
+        eval_configs=tasks.evaluation_configs(eval_env, config.eval_episodes, config.eval_seed),
+        set_config=lambda c: tasks.set_next_config(eval_env, c),
+        learner=None, buffers=None, shaper=None, random_states={},
+        policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
+                     "base_demonstrations": int(base["demonstrations"])})
+
+
+__all__ = ["DEFAULTS", "PRESETS", "build"]

@@ -1,0 +1,109 @@
+"""HIL-SERL (Luo et al. 2024): full-policy SAC in the RLPD style, with the operator in the
+loop and no base policy.
+
+    reshil train hil_serl task=peg_in_hole_easy seed=0
+
+SAC (``reshil.loss.SACLossNoEntropyBackup``) learns the whole action from scratch: the
+policy is a tanh-Gaussian on the observation, run through the residual pipeline with a
+zero base (``ZeroBasePolicy``), so the transforms, buffers and stored layout are Res-HIL's.
+Batches are 50/50 from the demo buffer (the 20 demonstrations, and every intervention) and
+the online buffer (everything); there is no BC term, no residual penalty and no shaping.
+
+The values are HIL-SERL's (``make_sac_pixel_agent`` and ``SACAgent`` in the authors'
+``serl_launcher``): discount 0.97, batch 256, actor, critic and temperature lr 3e-4,
+tau 0.005, 2 critics, initial temperature 0.01, target entropy -|A|/2, no entropy in the
+backup, 256x256 networks with tanh activations and LayerNorm (policy and critics), and 2
+critic steps per actor step. Its gradient clipping is not in those files; ours (1 / 10) is
+kept. The update-to-data ratio is the shared 4.
+"""
+
+from __future__ import annotations
+
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.envs import Compose
+from torchrl.objectives import ValueEstimators
+
+from reshil import base_policy, demos, keys, tasks
+from reshil.base_policy import ZeroBasePolicy
+from reshil.buffers import PairedReplayBuffer
+from reshil.config import TrainConfig
+from reshil.loss import SACLossNoEntropyBackup
+from reshil.networks import make_critic, make_gaussian_actor
+from reshil.shaping import InterventionRewardShaper, ShapingConfig
+from reshil.train import SACLearner, Setup, resolve_device, seed_everything
+from reshil.transforms import InterventionTransform, ResidualActionTransform
+
+from .common import demo_transitions, demonstrations
+from .res_hil import nobody
+
+ACTION_DIM = 6
+
+DEFAULTS: dict = {
+    "lambda_int": 0.0, "lambda_bc": 0.0, "lambda_res": 0.0,
+    "gamma": 0.97, "batch_size": 256, "actor_lr": 3e-4, "critic_lr": 3e-4, "tau": 0.005,
+    "policy_delay": 2, "critic_layer_norm": True, "alpha_init": 0.01,
+    "target_entropy_per_dim": -0.5, "backup_entropy": False,
+    "exploration_noise": 0.0,  # SAC explores by sampling its policy
+}
+
+
+def build(config: TrainConfig, *, progress: bool = True) -> Setup:
+    device = resolve_device(config.device)
+    dataset = demonstrations(config.task, config.n_demos, config.seed, config.base_cache,
+                             progress=progress)
+    seed_everything(config.seed)
+
+    env = tasks.make_env(config.task, seed=config.seed)
+    operator = (tasks.SimulatedOperator(env, seed=config.seed) if config.operator == "sim"
+                else nobody)
+    env.append_transform(Compose(InterventionTransform([operator]),
+                                 ResidualActionTransform(ZeroBasePolicy(ACTION_DIM))))
+    eval_env = tasks.make_env(config.task, seed=config.eval_seed)
+    eval_env.append_transform(ResidualActionTransform(ZeroBasePolicy(ACTION_DIM)))
+
+    observation_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
+    data, _ = demos.load_dataset(dataset)
+    stats = base_policy.normalisation(data[keys.OBSERVATION].float(),
+                                      data[keys.ACTION].float())
+    normalise = {"observation_loc": stats["observation_mean"],
+                 "observation_scale": stats["observation_std"]}
+    actor = make_gaussian_actor(observation_dim, ACTION_DIM, hidden=config.hidden_sizes,
+                                activation=nn.Tanh, layer_norm=True, **normalise)
+    critic = make_critic(observation_dim, ACTION_DIM, hidden=config.hidden_sizes,
+                         layer_norm=config.critic_layer_norm, activation=nn.Tanh, **normalise)
+    loss = SACLossNoEntropyBackup(
+        actor, critic, num_qvalue_nets=2, alpha_init=config.alpha_init,
+        target_entropy=config.target_entropy_per_dim * ACTION_DIM,
+        backup_entropy=config.backup_entropy)
+    # Q on the executed action (the human's where it acted); the shaped reward equals the
+    # task's, lambda_int being 0. (SACLoss would take the actor's output key for action.)
+    loss.set_keys(action=keys.ACTION, reward=keys.REWARD_SHAPED)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
+    loss.to(device)
+    actor.to(device)
+
+    buffers = PairedReplayBuffer(config.buffer_capacity, demo_fraction=config.demo_fraction)
+    buffers.extend_demos(demo_transitions(dataset, ZeroBasePolicy(ACTION_DIM)))
+    shaper = InterventionRewardShaper(ShapingConfig(
+        lambda_int=config.lambda_int, rho=config.shaping_rho,
+        penalised_steps=config.shaping_steps, penalised_onsets=config.shaping_onsets))
+    # SAC explores by sampling its own distribution (the collector's RANDOM exploration).
+    policy = TensorDictSequential(actor, TensorDictModule(
+        nn.Identity(), in_keys=[keys.ACTION_RESIDUAL], out_keys=[keys.ACTION]))
+
+    random_states = {"env": tasks.composer_env_of(env).random_state}
+    if config.operator == "sim":
+        random_states["operator"] = operator.random_state
+    return Setup(
+        env=env, policy=policy, actor=actor, eval_env=eval_env,
+        eval_configs=tasks.evaluation_configs(eval_env, config.eval_episodes, config.eval_seed),
+        set_config=lambda c: tasks.set_next_config(eval_env, c),
+        learner=SACLearner(loss, config), buffers=buffers, shaper=shaper,
+        random_states=random_states, device=device,
+        policy_file={"task": config.task, "base_checkpoint": None,
+                     "base_demonstrations": None, "observation_dim": int(observation_dim),
+                     "action_dim": ACTION_DIM, "hidden_sizes": list(config.hidden_sizes)})
+
+
+__all__ = ["DEFAULTS", "build"]

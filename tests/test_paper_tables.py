@@ -1,0 +1,108 @@
+"""benchmarks/paper_tables.py: the table builder on fixture CSVs, grid resume, and real
+2-run grids on the local pool and on Ray (skipped only when ray is not installed)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import pathlib
+import sys
+
+import pytest
+
+from reshil.config import TrainConfig
+from reshil.train import RunFolder
+
+from test_train import tiny  # noqa: F401  (the module fixture: tiny ACT, 2 demos)
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("paper_tables",
+                                               ROOT / "benchmarks" / "paper_tables.py")
+paper_tables = importlib.util.module_from_spec(_spec)
+sys.modules["paper_tables"] = paper_tables  # dataclasses look their module up
+_spec.loader.exec_module(paper_tables)
+
+
+def _fixture_run(out, task, method, seed, successes, cycles=None, budget_minutes=20.0):
+    """A finished run folder: config.json and one metrics row every 2 minutes."""
+    folder = RunFolder(paper_tables.Run(task, method, seed).folder(out))
+    folder.write_config(method, TrainConfig(task=task, seed=seed,
+                                            budget_minutes=budget_minutes), {})
+    cycles = cycles or [None] * len(successes)
+    folder.write_metrics([{"transitions": 840 * i, "simulated_minutes": 2.0 * i,
+                           "success_rate": s, "mean_cycle_time_s": c,
+                           "intervention_ratio_window": 0.5 / (i + 1)}
+                          for i, (s, c) in enumerate(zip(successes, cycles))])
+
+
+def test_tables_give_the_right_numbers_from_fixture_csvs(tmp_path):
+    easy = "peg_in_hole_easy"
+    # res_hil: seeds reach 0.9 / 1.0 at 10 minutes (index 5), 1.0 / 0.96 at the end
+    _fixture_run(tmp_path, easy, "res_hil", 0, [0.3, 0.5, 0.7, 0.8, 0.9, 0.9, 1, 1, 1, 1, 1],
+                 cycles=[None] * 10 + [1.5])
+    _fixture_run(tmp_path, easy, "res_hil", 1, [0.3, 0.6, 0.8, 0.9, 1, 1, 1, 1, 1, 1, 0.96],
+                 cycles=[None] * 10 + [2.5])
+    _fixture_run(tmp_path, easy, "act", 0, [0.36] * 11, cycles=[6.0] * 11)
+    data = paper_tables.load(tmp_path, [easy], ["act", "res_hil", "hil_serl"], [0, 1])
+    text = paper_tables.tables(data, [easy], ["act", "res_hil", "hil_serl"])
+    assert "| Res-HIL | 95 (90-100) [paper 100] |" in text  # after 10 minutes
+    assert "| Res-HIL | 98 (96-100) [paper 100] |" in text  # final
+    assert "| ACT (20 demos) | 36 [paper 36] |" in text
+    assert "| Res-HIL | 2.00 [paper 2.67] |" in text and "| ACT (20 demos) | 6.00 [paper 6.37] |" in text
+    assert "| HIL-SERL | not run |" in text
+    # convergence: the seed mean first reaches 95% at 8 minutes (0.9 and 1.0)
+    assert paper_tables.convergence_minutes(data[(easy, "res_hil")]) == 8.0
+    ablation = paper_tables.ablation_table(data, easy, ["res_hil", "res_hil_no_bc"])
+    assert "| Res-HIL | 98 (96-100) | 8m | 100, 8m |" in ablation
+    assert "| w/o BC loss | not run | not run | 20, >30m (not converged) |" in ablation
+    assert paper_tables.at_minutes(data[(easy, "act")][0], 10.0)["success_rate"] == 0.36
+    paths = paper_tables.figures(data, [easy], ["act", "res_hil"], tmp_path / "figures")
+    assert [p.name for p in paths] == [f"{easy}-success_rate.png",
+                                       f"{easy}-intervention_ratio.png"]
+
+
+def test_an_unconverged_variant_shows_its_budget(tmp_path):
+    _fixture_run(tmp_path, "peg_in_hole_easy", "res_hil_no_bc", 0, [0.2] * 11)
+    data = paper_tables.load(tmp_path, ["peg_in_hole_easy"], ["res_hil_no_bc"], [0])
+    assert ">20m (not converged)" in paper_tables.ablation_table(
+        data, "peg_in_hole_easy", ["res_hil_no_bc"])
+
+
+def test_resuming_a_grid_runs_only_what_is_missing(tmp_path, monkeypatch):
+    easy = "peg_in_hole_easy"
+    _fixture_run(tmp_path, easy, "res_hil", 0, [0.5] * 11)  # finished
+    partial = paper_tables.Run(easy, "res_hil", 1).folder(tmp_path)
+    _fixture_run(tmp_path, easy, "res_hil", 1, [0.5] * 3)  # stopped at 4 minutes ...
+    (partial / "checkpoints").mkdir()
+    (partial / "checkpoints" / "LATEST").write_text("transitions-00001680")  # ... resumable
+    calls = []
+    monkeypatch.setattr(paper_tables, "execute",
+                        lambda argv, log: calls.append(argv) or {"returncode": 0, "wall_s": 0})
+    runs = [paper_tables.Run(easy, "res_hil", seed) for seed in (0, 1, 2)]
+    assert [paper_tables.status(r.folder(tmp_path)) for r in runs] == \
+        ["done", "partial", "missing"]
+    paper_tables.run_grid(runs, tmp_path, ["eval_episodes=2"], workers=2, progress=False)
+    assert len(calls) == 2
+    resumed = next(argv for argv in calls if "--resume" in argv)
+    assert resumed[resumed.index("--resume") + 1] == str(partial)
+    fresh = next(argv for argv in calls if "--resume" not in argv)
+    assert "seed=2" in fresh and "eval_episodes=2" in fresh
+
+
+def _two_act_runs(tiny_overrides, tmp_path, **kwargs):  # noqa: F811
+    runs = [paper_tables.Run("peg_in_hole_easy", "act", seed) for seed in (0, 1)]
+    results = paper_tables.run_grid(runs, tmp_path, tiny_overrides, progress=False, **kwargs)
+    assert [results[r]["returncode"] for r in runs] == [0, 0], [
+        (r.folder(tmp_path) / "run.log").read_text() for r in runs]
+    assert all(paper_tables.status(r.folder(tmp_path)) == "done" for r in runs)
+    saved = json.loads((runs[1].folder(tmp_path) / "config.json").read_text())
+    assert saved["config"]["seed"] == 1 and saved["config"]["threads"] == 1
+
+
+def test_a_two_run_grid_on_the_local_pool(tiny, tmp_path):  # noqa: F811
+    _two_act_runs(tiny, tmp_path, workers=2)
+
+
+def test_a_two_run_grid_on_ray_local(tiny, tmp_path):  # noqa: F811
+    pytest.importorskip("ray", reason="ray is an optional extra: pip install 'reshil[ray]'")
+    _two_act_runs(tiny, tmp_path, workers=2, ray_address="local")

@@ -1,0 +1,102 @@
+"""Each baseline recipe end to end on a tiny budget (``act``, ``act_100``, ``resfit``,
+``hil_serl``), and the pieces they add: n-step storage and SAC's target."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+import reshil_recipes
+from reshil import cli, keys
+from reshil.config import TrainConfig
+from reshil.loss import SACLossNoEntropyBackup
+from reshil.networks import make_critic, make_gaussian_actor
+
+from test_train import tiny  # noqa: F401  (the module fixture: tiny ACT, 2 demos)
+
+
+def _run(capsys, tmp_path, recipe, overrides):
+    run_dir = tmp_path / recipe
+    code = cli.main(["train", recipe, *overrides, "--out", str(run_dir), "--quiet"])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    with (run_dir / "metrics.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    return run_dir, rows, out.out
+
+
+def test_recipe_names_include_the_papers_rows():
+    names = reshil_recipes.recipe_names()
+    for name in ("res_hil", "naive_res_hil", "res_hil_no_zero_init", "res_hil_no_shaping",
+                 "res_hil_no_bc", "act", "act_100", "resfit", "hil_serl"):
+        assert name in names
+
+
+def test_act_evaluates_the_frozen_base_on_the_schedule(tiny, tmp_path, capsys):  # noqa: F811
+    run_dir, rows, out = _run(capsys, tmp_path, "act", tiny)
+    assert [int(r["transitions"]) for r in rows] == [0, 30, 60]
+    assert len({r["success_rate"] for r in rows}) == 1  # frozen: one level throughout
+    assert all(r["updates"] == "0" and r["loss_qvalue"] == "" for r in rows)
+    assert "act (frozen, ACT-2)" in out
+    assert not (run_dir / "checkpoints").exists()
+
+
+def test_act_100_is_act_with_100_demos():
+    module, values = reshil_recipes.resolve("act_100")
+    assert module is reshil_recipes.RECIPES["act"] and values["n_demos"] == 100
+
+
+def test_resfit_trains_a_residual_with_n_step_returns_and_no_operator(
+        tiny, tmp_path, capsys):  # noqa: F811
+    run_dir, rows, _ = _run(capsys, tmp_path, "resfit",
+                            [*tiny, "critic_warmup_updates=0"])
+    config = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text())["config"])
+    assert (config.n_step, config.operator, config.lambda_bc, config.lambda_res) == \
+        (3, "none", 0.0, 0.0)
+    assert float(rows[-1]["intervention_ratio"]) == 0.0
+    # a pure TD3 objective: the actor loss is its RL term alone (no BC, no penalty)
+    assert float(rows[-1]["loss_actor"]) == pytest.approx(float(rows[-1]["loss_actor_rl"]))
+    from reshil.buffers import PairedReplayBuffer
+
+    buffers = PairedReplayBuffer(1000)
+    buffers.loads(run_dir / "checkpoints" / "transitions-00000060" / "buffers")
+    steps = buffers.online.storage.get(slice(0, len(buffers.online)))[keys.STEPS_TO_NEXT_OBS]
+    assert int(steps.max()) == 3 and int(steps.min()) >= 1
+    demo_steps = buffers.demo.storage.get(slice(0, len(buffers.demo)))[keys.STEPS_TO_NEXT_OBS]
+    assert int(demo_steps.max()) == 3  # the demos are n-step too
+
+
+def test_hil_serl_trains_sac_with_no_base(tiny, tmp_path, capsys):  # noqa: F811
+    run_dir, rows, out = _run(capsys, tmp_path, "hil_serl", tiny)
+    assert rows[-1]["loss_actor"] != "" and rows[-1]["loss_alpha"] != ""
+    assert float(rows[-1]["alpha"]) > 0
+    assert "at the start (no base policy)" in out
+    assert float(rows[-1]["intervention_ratio"]) > 0  # the operator is in the loop
+
+
+def _sac_batch(n=8, terminated=False):
+    return TensorDict({
+        "observation": torch.randn(n, 3), "action": torch.rand(n, 2) * 2 - 1,
+        "next": TensorDict({"observation": torch.randn(n, 3), "reward": torch.rand(n, 1),
+                            "done": torch.full((n, 1), terminated),
+                            "terminated": torch.full((n, 1), terminated)}, [n])}, [n])
+
+
+@pytest.mark.parametrize("backup", [False, True])
+def test_sac_target_backs_the_entropy_up_only_when_asked(backup):
+    torch.manual_seed(0)
+    actor = make_gaussian_actor(3, 2, action_key="action")
+    loss = SACLossNoEntropyBackup(actor, make_critic(3, 2), alpha_init=1.0,
+                                  backup_entropy=backup)
+    batch = _sac_batch()
+    targets = []
+    for log_alpha in (0.0, 3.0):
+        loss.log_alpha.data.fill_(log_alpha)
+        torch.manual_seed(1)  # the same next-action sample
+        targets.append(loss.qvalue_v2_loss(batch.clone())[0].detach())  # via the target
+    assert torch.equal(targets[0], targets[1]) is (not backup)
+    assert loss._alpha.item() == pytest.approx(torch.e ** 3)  # the actor's alpha is intact
