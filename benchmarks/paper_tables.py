@@ -8,7 +8,7 @@ simulated minutes, one line per method, the ACT-20/100 levels dashed).
     python benchmarks/paper_tables.py --grid methods --tables-only        # from what is there
 
 Each run writes its own folder, OUT/TASK/METHOD/seed-S (``reshil train``'s run folder:
-metrics.csv is the run's CSV, run.log its output). A grid resumes: finished runs are
+metrics.csv is the run's CSV; its output goes to OUT/logs/). A grid resumes: finished runs are
 skipped, runs with a checkpoint continue with ``--resume``, the rest start. Runs go to a
 pool of ``--workers`` worker processes on this machine (one ``reshil train`` process each,
 one torch thread each), or, with ``--ray ADDRESS`` (``--ray local`` starts one), to Ray
@@ -81,6 +81,10 @@ class Run:
     def folder(self, out: pathlib.Path) -> pathlib.Path:
         return out / self.task / self.method / f"seed-{self.seed}"
 
+    def log(self, out: pathlib.Path) -> pathlib.Path:
+        """Its output (beside the run folder, which a fresh start replaces)."""
+        return out / "logs" / f"{self.task}-{self.method}-seed-{self.seed}.log"
+
 
 def status(run_dir: pathlib.Path) -> str:
     """``done`` (metrics reach the budget), ``partial`` (a checkpoint to resume from) or
@@ -114,8 +118,7 @@ def run_grid(runs: list[Run], out: pathlib.Path, overrides: list[str], *, worker
     skipped = len(runs) - len(todo)
     if skipped:
         print(f"{skipped} of {len(runs)} runs already finished: skipped")
-    jobs = {run: (command(run, out, overrides), str(run.folder(out) / "run.log"))
-            for run in todo}
+    jobs = {run: (command(run, out, overrides), str(run.log(out))) for run in todo}
     results: dict[Run, dict] = {}
     from tqdm import tqdm
 
@@ -142,7 +145,7 @@ def run_grid(runs: list[Run], out: pathlib.Path, overrides: list[str], *, worker
     bar.close()
     failed = [run for run, result in results.items() if result["returncode"] != 0]
     for run in failed:
-        print(f"FAILED: {run} (see {run.folder(out) / 'run.log'})", file=sys.stderr)
+        print(f"FAILED: {run} (see {run.log(out)})", file=sys.stderr)
     return results
 
 

@@ -9,10 +9,16 @@ import pathlib
 import torch
 from tensordict import TensorDictBase
 
-from reshil import base_policy, demos, keys
+from typing import Callable
+
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import Compose
+
+from reshil import base_policy, demos, keys, tasks
 from reshil.buffers import label_demonstrations
 from reshil.config import TrainConfig
 from reshil.train import STORED_KEYS
+from reshil.transforms import InterventionTransform, ResidualActionTransform
 
 
 def cache_cell(cache: str | pathlib.Path, task: str, n_demos: int, seed: int) -> pathlib.Path:
@@ -89,6 +95,32 @@ def demo_transitions(dataset: pathlib.Path, base: TensorDictBase) -> TensorDictB
     return labelled.select(*STORED_KEYS)
 
 
+def nobody(observation, proposed_action):
+    """The operator of a run without one: never intervenes (keeps the stored layout)."""
+    return None
+
+
+def envs(config: TrainConfig, make_base: Callable[[], TensorDictModuleBase]) -> dict:
+    """The ``Setup`` fields about environments: the collection env (the operator, if any,
+    sees ``clip(a_base + a_res)`` and may take over; a fresh ``make_base()`` writes
+    ``a_base``), the evaluation env (its own base, no operator), the fixed evaluation
+    configurations, and the numpy generators a checkpoint saves (env, operator)."""
+    env = tasks.make_env(config.task, seed=config.seed)
+    operator = (tasks.SimulatedOperator(env, seed=config.seed) if config.operator == "sim"
+                else nobody)
+    env.append_transform(Compose(InterventionTransform([operator]),
+                                 ResidualActionTransform(make_base())))
+    eval_env = tasks.make_env(config.task, seed=config.eval_seed)
+    eval_env.append_transform(ResidualActionTransform(make_base()))
+    random_states = {"env": tasks.composer_env_of(env).random_state}
+    if config.operator == "sim":
+        random_states["operator"] = operator.random_state
+    return {"env": env, "eval_env": eval_env, "random_states": random_states,
+            "eval_configs": tasks.evaluation_configs(eval_env, config.eval_episodes,
+                                                     config.eval_seed),
+            "set_config": lambda c: tasks.set_next_config(eval_env, c)}
+
+
 def frozen_base(checkpoint: dict) -> base_policy.FrozenACTPolicy:
     """A frozen copy of the base for one env (each env keeps its own chunk state)."""
     return base_policy.FrozenACTPolicy(checkpoint, num_envs=1)
@@ -100,5 +132,5 @@ def _bar(total: int, desc: str, unit: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit=unit, disable=not enabled)
 
 
-__all__ = ["base_checkpoint", "cache_cell", "demo_transitions", "demonstrations",
-           "frozen_base", "resolve_base"]
+__all__ = ["base_checkpoint", "cache_cell", "demo_transitions", "demonstrations", "envs",
+           "frozen_base", "nobody", "resolve_base"]

@@ -21,10 +21,9 @@ from __future__ import annotations
 
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.envs import Compose
 from torchrl.objectives import ValueEstimators
 
-from reshil import base_policy, demos, keys, tasks
+from reshil import base_policy, demos, keys
 from reshil.base_policy import ZeroBasePolicy
 from reshil.buffers import PairedReplayBuffer
 from reshil.config import TrainConfig
@@ -32,10 +31,8 @@ from reshil.loss import SACLossNoEntropyBackup
 from reshil.networks import make_critic, make_gaussian_actor
 from reshil.shaping import InterventionRewardShaper, ShapingConfig
 from reshil.train import SACLearner, Setup, resolve_device, seed_everything
-from reshil.transforms import InterventionTransform, ResidualActionTransform
 
-from .common import demo_transitions, demonstrations
-from .res_hil import nobody
+from .common import demo_transitions, demonstrations, envs
 
 ACTION_DIM = 6
 
@@ -54,15 +51,8 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
                              progress=progress)
     seed_everything(config.seed)
 
-    env = tasks.make_env(config.task, seed=config.seed)
-    operator = (tasks.SimulatedOperator(env, seed=config.seed) if config.operator == "sim"
-                else nobody)
-    env.append_transform(Compose(InterventionTransform([operator]),
-                                 ResidualActionTransform(ZeroBasePolicy(ACTION_DIM))))
-    eval_env = tasks.make_env(config.task, seed=config.eval_seed)
-    eval_env.append_transform(ResidualActionTransform(ZeroBasePolicy(ACTION_DIM)))
-
-    observation_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
+    environments = envs(config, lambda: ZeroBasePolicy(ACTION_DIM))
+    observation_dim = environments["env"].observation_spec[keys.OBSERVATION].shape[-1]
     data, _ = demos.load_dataset(dataset)
     stats = base_policy.normalisation(data[keys.OBSERVATION].float(),
                                       data[keys.ACTION].float())
@@ -92,16 +82,10 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     policy = TensorDictSequential(actor, TensorDictModule(
         nn.Identity(), in_keys=[keys.ACTION_RESIDUAL], out_keys=[keys.ACTION]))
 
-    random_states = {"env": tasks.composer_env_of(env).random_state}
-    if config.operator == "sim":
-        random_states["operator"] = operator.random_state
     return Setup(
-        env=env, policy=policy, actor=actor, eval_env=eval_env,
-        eval_configs=tasks.evaluation_configs(eval_env, config.eval_episodes, config.eval_seed),
-        set_config=lambda c: tasks.set_next_config(eval_env, c),
-        learner=SACLearner(loss, config), buffers=buffers, shaper=shaper,
-        random_states=random_states, device=device,
-        policy_file={"task": config.task, "base_checkpoint": None,
+        **environments, policy=policy, actor=actor,
+        learner=SACLearner(loss, config), buffers=buffers, shaper=shaper, device=device,
+        policy_file={"task": config.task, "base_checkpoint": None, "actor_kind": "gaussian",
                      "base_demonstrations": None, "observation_dim": int(observation_dim),
                      "action_dim": ACTION_DIM, "hidden_sizes": list(config.hidden_sizes)})
 

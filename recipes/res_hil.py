@@ -10,14 +10,12 @@ ablation rows are presets over it: a few flags each, see ``PRESETS``.
 
 from __future__ import annotations
 
-import numpy as np
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.data import Bounded
-from torchrl.envs import Compose
 from torchrl.modules import AdditiveGaussianModule
 
-from reshil import base_policy, keys, tasks
+from reshil import base_policy, keys
 from reshil.buffers import PairedReplayBuffer
 from reshil.config import TrainConfig
 from reshil.loss import TD3BCResidualLoss
@@ -25,9 +23,8 @@ from reshil.networks import make_critic, make_residual_actor
 from reshil.nstep import NStepStream, n_step_transitions
 from reshil.shaping import InterventionRewardShaper, ShapingConfig
 from reshil.train import Setup, TD3Learner, resolve_device, seed_everything
-from reshil.transforms import InterventionTransform, ResidualActionTransform
 
-from .common import demo_transitions, frozen_base, resolve_base
+from .common import demo_transitions, envs, frozen_base, nobody, resolve_base
 
 DEFAULTS: dict = {}  # TrainConfig's defaults are this recipe's
 
@@ -38,11 +35,6 @@ PRESETS: dict[str, dict] = {
     "res_hil_no_shaping": {"lambda_int": 0.0},
     "res_hil_no_bc": {"lambda_bc": 0.0},
 }
-
-
-def nobody(observation, proposed_action):
-    """The operator of a run without one: never intervenes (keeps the stored layout)."""
-    return None
 
 
 def exploration_policy(actor: TensorDictModule, config: TrainConfig) -> TensorDictSequential:
@@ -66,16 +58,8 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     # a run must not depend on whether its base was cached.
     seed_everything(config.seed)
 
-    # Collection env: the operator looks at clip(a_base + a_res) and may take over.
-    env = tasks.make_env(config.task, seed=config.seed)
-    operator = (tasks.SimulatedOperator(env, seed=config.seed) if config.operator == "sim"
-                else nobody)
-    env.append_transform(Compose(InterventionTransform([operator]),
-                                 ResidualActionTransform(frozen_base(base))))
-    eval_env = tasks.make_env(config.task, seed=config.eval_seed)
-    eval_env.append_transform(ResidualActionTransform(frozen_base(base)))
-
-    observation_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
+    environments = envs(config, lambda: frozen_base(base))
+    observation_dim = environments["env"].observation_spec[keys.OBSERVATION].shape[-1]
     normalise = {"observation_loc": base["stats"]["observation_mean"],  # the demos' statistics
                  "observation_scale": base["stats"]["observation_std"]}
     actor = make_residual_actor(observation_dim, 6, hidden=config.hidden_sizes,
@@ -98,17 +82,11 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
         lambda_int=config.lambda_int, rho=config.shaping_rho,
         penalised_steps=config.shaping_steps, penalised_onsets=config.shaping_onsets))
 
-    random_states: dict[str, np.random.RandomState] = {
-        "env": tasks.composer_env_of(env).random_state}
-    if config.operator == "sim":
-        random_states["operator"] = operator.random_state
     return Setup(
-        env=env, policy=exploration_policy(actor, config), actor=actor, eval_env=eval_env,
-        eval_configs=tasks.evaluation_configs(eval_env, config.eval_episodes, config.eval_seed),
-        set_config=lambda c: tasks.set_next_config(eval_env, c),
+        **environments, policy=exploration_policy(actor, config), actor=actor,
         learner=TD3Learner(loss, config), buffers=buffers, shaper=shaper,
         n_step=NStepStream(config.n_step, config.gamma) if config.n_step > 1 else None,
-        random_states=random_states, device=device,
+        device=device,
         policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
                      "base_demonstrations": int(base["demonstrations"]),
                      "observation_dim": int(observation_dim), "action_dim": 6,

@@ -258,23 +258,36 @@ class ResidualRunner:
             raise ValueError(f"{path} is not a reshil residual policy")
         if saved["task"] != task:
             raise ValueError(f"{run_dir} was trained on {saved['task']!r}, not {task!r}")
-        self.base = BasePolicyRunner(saved["base_checkpoint"], env, task=task)
-        self.actor = make_residual_actor(saved["observation_dim"], saved["action_dim"],
-                                         hidden=saved["hidden_sizes"],
-                                         scale=saved["residual_scale"])
+        if saved.get("actor_kind") == "gaussian" or saved.get("base_checkpoint") is None:
+            # full-policy SAC (hil_serl): no base
+            from reshil.networks import make_gaussian_actor
+
+            self.base = None
+            self.action_dim = saved["action_dim"]
+            self.actor = make_gaussian_actor(saved["observation_dim"], saved["action_dim"],
+                                             hidden=saved["hidden_sizes"])
+        else:
+            self.base = BasePolicyRunner(saved["base_checkpoint"], env, task=task)
+            self.actor = make_residual_actor(saved["observation_dim"], saved["action_dim"],
+                                             hidden=saved["hidden_sizes"],
+                                             scale=saved["residual_scale"])
         self.actor.load_state_dict(saved["actor"])
         self.actor.eval()
         self._keys = observation_keys(env)
 
     def reset(self) -> None:
-        self.base.reset()
+        if self.base is not None:
+            self.base.reset()
 
     @torch.no_grad()
     def __call__(self, observation: dict) -> np.ndarray:
-        base = self.base(observation)
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        base = self.base(observation) if self.base is not None else np.zeros(self.action_dim)
         flat = torch.as_tensor(flatten_observation(observation, self._keys), dtype=torch.float32)
-        td = self.actor(TensorDict(observation=flat,
-                                   action_base=torch.as_tensor(base, dtype=torch.float32)))
+        with set_exploration_type(ExplorationType.DETERMINISTIC):  # as the loop evaluates
+            td = self.actor(TensorDict(observation=flat,
+                                       action_base=torch.as_tensor(base, dtype=torch.float32)))
         residual = td["action_residual"].double().numpy()
         return np.clip(base + residual, -1.0, 1.0)
 

@@ -106,23 +106,21 @@ class TD3Learner:
         self.target_updater = SoftUpdate(loss, tau=config.tau)
         self.updates = 0
 
+    _optimizers = ("actor_optimizer", "critic_optimizer")
+
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         # Critic step: both critics regress on the (shaped) TD target.
         loss_qvalue, _ = self.loss.value_loss(batch)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        loss_qvalue.backward()
-        nn.utils.clip_grad_norm_(self.critic_params, self.config.grad_clip_critic)
-        self.critic_optimizer.step()
+        _step(self.critic_optimizer, loss_qvalue, self.critic_params,
+              self.config.grad_clip_critic)
         terms = {"loss_qvalue": float(loss_qvalue.detach())}
         self.updates += 1
         # Delayed actor step (after the critic's warm-up) and target update.
         if self.updates % self.config.policy_delay == 0:
             if self.updates > self.config.critic_warmup_updates:
                 loss_actor, metadata = self.loss.actor_loss(batch)
-                self.actor_optimizer.zero_grad(set_to_none=True)
-                loss_actor.backward()
-                nn.utils.clip_grad_norm_(self.actor_params, self.config.grad_clip_actor)
-                self.actor_optimizer.step()
+                _step(self.actor_optimizer, loss_actor, self.actor_params,
+                      self.config.grad_clip_actor)
                 terms["loss_actor"] = float(loss_actor.detach())
                 for name in ("loss_actor_rl", "loss_actor_residual", "loss_actor_bc"):
                     terms[name] = float(metadata[name])
@@ -131,70 +129,55 @@ class TD3Learner:
 
     def state_dict(self) -> dict:
         return {"loss": self.loss.state_dict(), "updates": self.updates,
-                "actor_optimizer": self.actor_optimizer.state_dict(),
-                "critic_optimizer": self.critic_optimizer.state_dict()}
+                **{name: getattr(self, name).state_dict() for name in self._optimizers}}
 
     def load_state_dict(self, state: dict) -> None:
         self.loss.load_state_dict(state["loss"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        for name in self._optimizers:
+            getattr(self, name).load_state_dict(state[name])
         self.updates = state["updates"]
 
 
-class SACLearner:
+def _step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params: list,
+          clip: float | None) -> None:
+    """One optimiser step on ``loss``, its gradient norm clipped to ``clip`` first."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if clip is not None:
+        nn.utils.clip_grad_norm_(params, clip)
+    optimizer.step()
+
+
+class SACLearner(TD3Learner):
     """The update of a SAC loss (``reshil.loss.SACLossNoEntropyBackup``): a critic step and
     a soft target update every update, an actor and a temperature step every
-    ``policy_delay`` updates (HIL-SERL's critic-to-actor ratio), each network with its
-    gradient-norm clip; same interface as ``TD3Learner``."""
+    ``policy_delay`` updates (HIL-SERL's critic-to-actor ratio), the networks' gradient
+    norms clipped as in ``TD3Learner``."""
+
+    _optimizers = ("actor_optimizer", "critic_optimizer", "alpha_optimizer")
 
     def __init__(self, loss, config: TrainConfig) -> None:
-        self.loss = loss
-        self.config = config
-        self.actor_params = list(loss.actor_network_params.values(True, True))
-        self.critic_params = list(loss.qvalue_network_params.values(True, True))
-        self.actor_optimizer = torch.optim.Adam(self.actor_params, lr=config.actor_lr)
-        self.critic_optimizer = torch.optim.Adam(self.critic_params, lr=config.critic_lr)
+        super().__init__(loss, config)
         self.alpha_optimizer = torch.optim.Adam([loss.log_alpha], lr=config.actor_lr)
-        self.target_updater = SoftUpdate(loss, tau=config.tau)
-        self.updates = 0
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         loss_qvalue, _ = self.loss.qvalue_v2_loss(batch)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        loss_qvalue.backward()
-        nn.utils.clip_grad_norm_(self.critic_params, self.config.grad_clip_critic)
-        self.critic_optimizer.step()
+        _step(self.critic_optimizer, loss_qvalue, self.critic_params,
+              self.config.grad_clip_critic)
         self.target_updater.step()
         terms = {"loss_qvalue": float(loss_qvalue.detach())}
         self.updates += 1
         if self.updates % self.config.policy_delay == 0 and \
                 self.updates > self.config.critic_warmup_updates:
             loss_actor, metadata = self.loss.actor_loss(batch)
-            self.actor_optimizer.zero_grad(set_to_none=True)
-            loss_actor.backward()
-            nn.utils.clip_grad_norm_(self.actor_params, self.config.grad_clip_actor)
-            self.actor_optimizer.step()
+            _step(self.actor_optimizer, loss_actor, self.actor_params,
+                  self.config.grad_clip_actor)
             loss_alpha = self.loss.alpha_loss(metadata["log_prob"]).mean()
-            self.alpha_optimizer.zero_grad(set_to_none=True)
-            loss_alpha.backward()
-            self.alpha_optimizer.step()
+            _step(self.alpha_optimizer, loss_alpha, [self.loss.log_alpha], None)
             terms.update(loss_actor=float(loss_actor.detach()),
                          loss_alpha=float(loss_alpha.detach()),
                          alpha=float(self.loss.log_alpha.detach().exp()))
         return terms
-
-    def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(), "updates": self.updates,
-                "actor_optimizer": self.actor_optimizer.state_dict(),
-                "critic_optimizer": self.critic_optimizer.state_dict(),
-                "alpha_optimizer": self.alpha_optimizer.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
-        self.updates = state["updates"]
 
 
 @dataclasses.dataclass

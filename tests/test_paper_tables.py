@@ -93,7 +93,7 @@ def _two_act_runs(tiny_overrides, tmp_path, **kwargs):  # noqa: F811
     runs = [paper_tables.Run("peg_in_hole_easy", "act", seed) for seed in (0, 1)]
     results = paper_tables.run_grid(runs, tmp_path, tiny_overrides, progress=False, **kwargs)
     assert [results[r]["returncode"] for r in runs] == [0, 0], [
-        (r.folder(tmp_path) / "run.log").read_text() for r in runs]
+        r.log(tmp_path).read_text() for r in runs]
     assert all(paper_tables.status(r.folder(tmp_path)) == "done" for r in runs)
     saved = json.loads((runs[1].folder(tmp_path) / "config.json").read_text())
     assert saved["config"]["seed"] == 1 and saved["config"]["threads"] == 1

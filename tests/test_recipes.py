@@ -76,6 +76,11 @@ def test_hil_serl_trains_sac_with_no_base(tiny, tmp_path, capsys):  # noqa: F811
     assert float(rows[-1]["alpha"]) > 0
     assert "at the start (no base policy)" in out
     assert float(rows[-1]["intervention_ratio"]) > 0  # the operator is in the loop
+    # `reshil eval --policy run:DIR` rebuilds the SAC policy (its mean, no base)
+    code = cli.main(["eval", "--task", "peg_in_hole_easy", "--policy", f"run:{run_dir}",
+                     "--episodes", "2", "--seed", "0", "--json", "--quiet"])
+    assert code == 0
+    assert json.loads(capsys.readouterr().out)["success_rate"] == float(rows[-1]["success_rate"])
 
 
 def _sac_batch(n=8, terminated=False):
