@@ -39,8 +39,10 @@ def n_step_transitions(rows: TensorDictBase, n: int, gamma: float, *,
         ...     "reward": torch.tensor([[1.], [2.], [4.], [8.]]),
         ...     "done": torch.tensor([[False], [True], [False], [False]])}}, [4])
         >>> out, complete = n_step_transitions(rows, 2, 0.5, reward_keys=[("next", "reward")])
-        >>> out["next", "reward"].reshape(-1).tolist(), out["steps_to_next_obs"].reshape(-1).tolist()
-        ([2.0, 2.0, 8.0, 8.0], [2, 1, 2, 1])
+        >>> out["next", "reward"].reshape(-1).tolist()
+        [2.0, 2.0, 8.0, 8.0]
+        >>> out["steps_to_next_obs"].reshape(-1).tolist()
+        [2, 1, 2, 1]
         >>> out["next", "observation"].reshape(-1).tolist(), complete.tolist()
         ([2.0, 2.0, 4.0, 4.0], [True, True, True, False])
     """

@@ -48,7 +48,8 @@ def test_tables_give_the_right_numbers_from_fixture_csvs(tmp_path):
     assert "| Res-HIL | 95 (90-100) [paper 100] |" in text  # after 10 minutes
     assert "| Res-HIL | 98 (96-100) [paper 100] |" in text  # final
     assert "| ACT (20 demos) | 36 [paper 36] |" in text
-    assert "| Res-HIL | 2.00 [paper 2.67] |" in text and "| ACT (20 demos) | 6.00 [paper 6.37] |" in text
+    assert "| Res-HIL | 2.00 [paper 2.67] |" in text
+    assert "| ACT (20 demos) | 6.00 [paper 6.37] |" in text
     assert "| HIL-SERL | not run |" in text
     # convergence: the seed mean first reaches 95% at 8 minutes (0.9 and 1.0)
     assert paper_tables.convergence_minutes(data[(easy, "res_hil")]) == 8.0
