@@ -3,6 +3,7 @@ demonstrations in the stored layout."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pathlib
 
@@ -16,9 +17,10 @@ from torchrl.envs import Compose
 
 from reshil import base_policy, demos, keys, tasks
 from reshil.buffers import label_demonstrations
-from reshil.config import TrainConfig
+from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
+from reshil.realtime import RealTimePacing
 from reshil.train import STORED_KEYS
-from reshil.transforms import InterventionTransform, ResidualActionTransform
+from reshil.transforms import InterventionTransform, ResidualActionTransform, TransitionCounter
 
 
 def cache_cell(cache: str | pathlib.Path, task: str, n_demos: int, seed: int) -> pathlib.Path:
@@ -100,22 +102,70 @@ def nobody(observation, proposed_action):
     return None
 
 
+def make_operator(config: TrainConfig, env):
+    """The operator of ``config.operator`` watching ``env`` (a ``tasks.make_env`` env)."""
+    if config.operator == "sim":
+        return tasks.SimulatedOperator(env, seed=config.seed)
+    if config.person_in_loop:
+        from reshil import teleop
+
+        return teleop.person_operator(config.operator, tasks.composer_env_of(env).physics)
+    return nobody
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectionEnv:
+    """Makes the collection env: the task, the operator (if any) seeing
+    ``clip(a_base + a_res)`` and able to take over, ``make_base()`` writing ``a_base``,
+    7 Hz wall-clock pacing when ``config.is_realtime()``, and a transition counter.
+    Picklable, so that an actor process (``learner_mode=async``) makes its own."""
+
+    config: TrainConfig
+    make_base: Callable[[], TensorDictModuleBase]
+
+    def build(self):
+        """(env, operator)."""
+        env = tasks.make_env(self.config.task, seed=self.config.seed)
+        operator = make_operator(self.config, env)
+        transforms = [InterventionTransform([operator]), ResidualActionTransform(self.make_base())]
+        if self.config.is_realtime():  # last: its inverse (the wait) runs first
+            transforms.append(RealTimePacing(TRANSITIONS_PER_MINUTE / 60))
+        transforms.append(TransitionCounter())
+        env.append_transform(Compose(*transforms))
+        return env, operator
+
+    def __call__(self):
+        return self.build()[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class FrozenBase:
+    """Picklable factory of a frozen ACT base read from ``checkpoint`` (one per env: each
+    keeps its own chunk state)."""
+
+    checkpoint: pathlib.Path
+
+    def __call__(self) -> base_policy.FrozenACTPolicy:
+        return frozen_base(base_policy.load_checkpoint(self.checkpoint))
+
+
 def envs(config: TrainConfig, make_base: Callable[[], TensorDictModuleBase]) -> dict:
-    """The ``Setup`` fields about environments: the collection env (the operator, if any,
-    sees ``clip(a_base + a_res)`` and may take over; a fresh ``make_base()`` writes
-    ``a_base``), the evaluation env (its own base, no operator), the fixed evaluation
-    configurations, and the numpy generators a checkpoint saves (env, operator)."""
-    env = tasks.make_env(config.task, seed=config.seed)
-    operator = (tasks.SimulatedOperator(env, seed=config.seed) if config.operator == "sim"
-                else nobody)
-    env.append_transform(Compose(InterventionTransform([operator]),
-                                 ResidualActionTransform(make_base())))
+    """The ``Setup`` fields about environments: the collection env (``CollectionEnv``; in
+    async mode only its factory, the actor process makes it), the evaluation env (its own
+    base, no operator), the fixed evaluation configurations, and the numpy generators a
+    checkpoint saves (env, operator; in async mode they live in the actor process).
+    ``make_base`` must be picklable for async mode."""
+    factory = CollectionEnv(config, make_base)
+    env, random_states = None, {}
+    if not config.is_async():
+        env, operator = factory.build()
+        random_states["env"] = tasks.composer_env_of(env).random_state
+        if config.operator == "sim":
+            random_states["operator"] = operator.random_state
     eval_env = tasks.make_env(config.task, seed=config.eval_seed)
     eval_env.append_transform(ResidualActionTransform(make_base()))
-    random_states = {"env": tasks.composer_env_of(env).random_state}
-    if config.operator == "sim":
-        random_states["operator"] = operator.random_state
-    return {"env": env, "eval_env": eval_env, "random_states": random_states,
+    return {"env": env, "make_env": factory, "eval_env": eval_env,
+            "random_states": random_states,
             "eval_configs": tasks.evaluation_configs(eval_env, config.eval_episodes,
                                                      config.eval_seed),
             "set_config": lambda c: tasks.set_next_config(eval_env, c)}
@@ -132,5 +182,5 @@ def _bar(total: int, desc: str, unit: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit=unit, disable=not enabled)
 
 
-__all__ = ["base_checkpoint", "cache_cell", "demo_transitions", "demonstrations", "envs",
-           "frozen_base", "nobody", "resolve_base"]
+__all__ = ["CollectionEnv", "FrozenBase", "base_checkpoint", "cache_cell", "demo_transitions",
+           "demonstrations", "envs", "frozen_base", "make_operator", "nobody", "resolve_base"]

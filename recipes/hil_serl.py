@@ -19,6 +19,8 @@ kept. The update-to-data ratio is the shared 4.
 
 from __future__ import annotations
 
+import functools
+
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.objectives import ValueEstimators
@@ -51,8 +53,8 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
                              progress=progress)
     seed_everything(config.seed)
 
-    environments = envs(config, lambda: ZeroBasePolicy(ACTION_DIM))
-    observation_dim = environments["env"].observation_spec[keys.OBSERVATION].shape[-1]
+    environments = envs(config, functools.partial(ZeroBasePolicy, ACTION_DIM))
+    observation_dim = environments["eval_env"].observation_spec[keys.OBSERVATION].shape[-1]
     data, _ = demos.load_dataset(dataset)
     stats = base_policy.normalisation(data[keys.OBSERVATION].float(),
                                       data[keys.ACTION].float())

@@ -24,7 +24,7 @@ from reshil.nstep import NStepStream, n_step_transitions
 from reshil.shaping import InterventionRewardShaper, ShapingConfig
 from reshil.train import Setup, TD3Learner, resolve_device, seed_everything
 
-from .common import demo_transitions, envs, frozen_base, nobody, resolve_base
+from .common import FrozenBase, demo_transitions, envs, frozen_base, nobody, resolve_base
 
 DEFAULTS: dict = {}  # TrainConfig's defaults are this recipe's
 
@@ -58,8 +58,8 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     # a run must not depend on whether its base was cached.
     seed_everything(config.seed)
 
-    environments = envs(config, lambda: frozen_base(base))
-    observation_dim = environments["env"].observation_spec[keys.OBSERVATION].shape[-1]
+    environments = envs(config, FrozenBase(base_path))
+    observation_dim = environments["eval_env"].observation_spec[keys.OBSERVATION].shape[-1]
     normalise = {"observation_loc": base["stats"]["observation_mean"],  # the demos' statistics
                  "observation_scale": base["stats"]["observation_std"]}
     actor = make_residual_actor(observation_dim, 6, hidden=config.hidden_sizes,

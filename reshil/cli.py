@@ -88,6 +88,33 @@ def _cmd_demos_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_episode(number: int, result: dict) -> None:
+    outcome = "success" if result["success"] else f"failed ({result['failure']})"
+    print(f"episode {number + 1}: {outcome}, {result['steps'] / 7:.1f} s", flush=True)
+
+
+def _cmd_demos_record(args: argparse.Namespace) -> int:
+    from reshil import demos, teleop
+
+    demos.check_output(args.out, overwrite=args.overwrite)  # before the person's time
+    path, metadata = teleop.record(args.task, args.device, episodes=args.n, seed=args.seed,
+                                   out=args.out, overwrite=args.overwrite,
+                                   report=_print_episode)
+    print(f"wrote {metadata['episodes']} teleoperated demonstrations "
+          f"({metadata['transitions']} transitions, {metadata['attempts']} tries) to {path}")
+    return 0
+
+
+def _cmd_teleop(args: argparse.Namespace) -> int:
+    from reshil import teleop
+
+    results = teleop.drive(args.task, args.device, episodes=args.episodes, seed=args.seed,
+                           report=_print_episode)
+    successes = sum(r["success"] for r in results)
+    print(f"{successes}/{len(results)} episodes succeeded")
+    return 0
+
+
 def _cmd_demos_info(args: argparse.Namespace) -> int:
     from reshil import demos
 
@@ -272,11 +299,45 @@ def build_parser() -> argparse.ArgumentParser:
                                 help="replace --out if it exists")
     collect_parser.add_argument("--quiet", action="store_true", help="no progress bar")
     collect_parser.set_defaults(func=_cmd_demos_collect)
+    record_parser = demos_commands.add_parser(
+        "record", help="record N teleoperated demonstrations (a person, in the viewer)",
+        description="Drive the task yourself in MuJoCo's viewer at 7 Hz with a keyboard or "
+                    "a SpaceMouse, and record N successful episodes into DIR, in the same "
+                    "dataset format as `demos collect` (metadata.json's demonstrator says a "
+                    "person made them). Keys: arrows move in x/y, Page Up/Down in z, "
+                    "Insert/Delete, Home/End and [ / ] rotate; Enter toggles holding "
+                    "control. Needs a display.")
+    record_parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
+    record_parser.add_argument("--device", required=True, choices=["keyboard", "spacemouse"])
+    record_parser.add_argument("--n", type=int, default=20,
+                               help="successful demonstrations to record (default: 20)")
+    record_parser.add_argument("--seed", type=int, default=0,
+                               help="seeds the initial configurations")
+    record_parser.add_argument("--out", required=True, help="dataset directory to write")
+    record_parser.add_argument("--overwrite", action="store_true",
+                               help="replace --out if it exists")
+    record_parser.set_defaults(func=_cmd_demos_record)
     info_parser = demos_commands.add_parser("info", help="summarise a dataset",
                                             description="Summarise a demonstration dataset.")
     info_parser.add_argument("path", help="dataset directory")
     info_parser.add_argument("--json", action="store_true", help="print one JSON object")
     info_parser.set_defaults(func=_cmd_demos_info)
+
+    teleop_parser = commands.add_parser(
+        "teleop", help="drive a simulated task by hand in the MuJoCo viewer",
+        description="Drive a simulated task yourself at 7 Hz of wall-clock time, watching "
+                    "MuJoCo's viewer: the device moves the tool relative to its pose, and "
+                    "letting go holds it still. Keyboard: arrows move in x/y, Page Up/Down "
+                    "in z, Insert/Delete, Home/End and [ / ] rotate; Enter toggles holding "
+                    "control. SpaceMouse: needs hidapi (pip install -e \".[devices]\"). "
+                    "Needs a display (a desktop, or xvfb-run).")
+    teleop_parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
+    teleop_parser.add_argument("--device", required=True, choices=["keyboard", "spacemouse"])
+    teleop_parser.add_argument("--episodes", type=int, default=5,
+                               help="episodes to drive (default: 5)")
+    teleop_parser.add_argument("--seed", type=int, default=0,
+                               help="seeds the initial configurations")
+    teleop_parser.set_defaults(func=_cmd_teleop)
 
     pretrain_parser = commands.add_parser(
         "pretrain", help="train the ACT base policy on a demonstration dataset",
@@ -336,11 +397,13 @@ ACT_DEFAULTS = _ACTDefaults()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from reshil.devices import DeviceUnavailable
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileExistsError, FileNotFoundError) as error:
+    except (ValueError, FileExistsError, FileNotFoundError, DeviceUnavailable) as error:
         parser.exit(2, f"reshil {args.command}: error: {error}\n")
 
 

@@ -22,6 +22,7 @@ import typing
 from typing import Any, Literal
 
 TRANSITIONS_PER_MINUTE = 420  # 7 Hz control: the paper counts its budgets in minutes
+PERSON_OPERATORS = ("keyboard", "spacemouse")  # operators that are a person at a device
 
 
 def _field(default: Any, doc: str) -> Any:
@@ -40,8 +41,10 @@ class TrainConfig:
               "uses 20 for peg-in-hole easy and 45 for the other tasks")
     budget_transitions_override: int = _field(
         0, "budget in transitions; when > 0 it replaces budget_minutes")
-    operator: Literal["sim", "none"] = _field(
-        "sim", "who intervenes: the simulated operator, or nobody")
+    operator: Literal["sim", "none", "keyboard", "spacemouse"] = _field(
+        "sim", "who intervenes: the simulated operator, nobody, or a person at the keyboard "
+               "or with a SpaceMouse, watching the MuJoCo viewer (README: Putting a human "
+               "in the loop)")
 
     # The base policy
     base_checkpoint: str = _field(
@@ -111,6 +114,15 @@ class TrainConfig:
     critic_warmup_updates: int = _field(
         0, "critic-only updates before the first actor step (open in the paper; ResFiT "
            "warms its critic up first)")
+    learner_mode: Literal["auto", "sync", "async"] = _field(
+        "auto", "sync: collect a batch, then update; async: an actor process collects "
+                "while the learner updates continuously (at most utd_ratio updates per "
+                "transition received); auto: async when a person is in the loop")
+    weight_sync_every: int = _field(
+        20, "async: learner updates between weight syncs to the actor process")
+    realtime: Literal["auto", "on", "off"] = _field(
+        "auto", "step the collection env at 7 Hz of wall-clock time; auto: on when a person "
+                "is in the loop")
     buffer_capacity: int = _field(
         200_000, "rows each replay buffer holds (preallocated in memory on first write)")
 
@@ -130,7 +142,7 @@ class TrainConfig:
                     "policy_delay", "frames_per_batch", "buffer_capacity",
                     "eval_every_minutes", "eval_episodes", "threads", "residual_scale",
                     "actor_lr", "critic_lr", "grad_clip_actor", "grad_clip_critic",
-                    "n_step", "alpha_init")
+                    "n_step", "alpha_init", "weight_sync_every")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
@@ -155,11 +167,28 @@ class TrainConfig:
             raise ValueError(f"hidden_sizes must be positive widths, got {self.hidden_sizes!r}")
         if self.device not in ("auto", "cpu") and not self.device.startswith("cuda"):
             raise ValueError(f"device must be auto, cpu or cuda[:N], got {self.device!r}")
-        for name in ("operator", "logger"):
+        for name in ("operator", "logger", "learner_mode", "realtime"):
             choices = typing.get_args(_hints()[name])
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {', '.join(choices)}, got "
                                  f"{getattr(self, name)!r}")
+        if self.person_in_loop and self.learner_mode == "sync":
+            raise ValueError(f"operator={self.operator} puts a person in the loop: "
+                             "learner_mode=sync would freeze the robot during every update "
+                             "phase; use learner_mode=async (or auto)")
+
+    @property
+    def person_in_loop(self) -> bool:
+        return self.operator in PERSON_OPERATORS
+
+    def is_async(self) -> bool:
+        """Whether collection runs in its own process, beside the learner."""
+        return self.learner_mode == "async" or (self.learner_mode == "auto"
+                                                and self.person_in_loop)
+
+    def is_realtime(self) -> bool:
+        """Whether the collection env waits for 7 Hz wall-clock deadlines."""
+        return self.realtime == "on" or (self.realtime == "auto" and self.person_in_loop)
 
     def budget_transitions(self) -> int:
         if self.budget_transitions_override > 0:

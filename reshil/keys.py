@@ -35,3 +35,7 @@ IS_DEMO = "is_demo"
 STEPS_TO_NEXT_OBS = "steps_to_next_obs"  # TorchRL's name (MultiStep, value estimators)
 STATE_ACTION_VALUE = "state_action_value"
 ENV_INDEX = "env_index"  # which sub-env a row belongs to, for stateful base policies
+# Written under ``next`` by collection envs that need them, never stored:
+STEP_STARTED = "step_started_s"  # RealTimePacing: when the step started (monotonic clock, s)
+STEP_LATE = "step_late"  # RealTimePacing: the step started after its deadline
+TRANSITION_INDEX = "transition_index"  # TransitionCounter: 0, 1, 2, ... over an env's life

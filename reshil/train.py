@@ -185,7 +185,9 @@ class Setup:
     """What a recipe wires for ``train``.
 
     Attributes:
-      env: the collection env (the residual and intervention transforms inside it).
+      env: the collection env (the residual and intervention transforms inside it); None
+        in async mode, where the actor process makes its own with ``make_env``.
+      make_env: a picklable factory of the collection env (for the actor process).
       policy: the exploration policy the collector runs (writes ``action``: the residual).
       actor: the residual actor, evaluated without noise; ``policy`` shares its weights.
       eval_env: an env with the residual transform and no operator.
@@ -201,7 +203,7 @@ class Setup:
         sizes), so ``reshil eval --policy run:DIR`` can rebuild the policy.
     """
 
-    env: EnvBase
+    env: EnvBase | None
     policy: TensorDictModuleBase
     actor: TensorDictModuleBase
     eval_env: EnvBase
@@ -214,6 +216,7 @@ class Setup:
     policy_file: dict
     device: torch.device = torch.device("cpu")
     n_step: NStepStream | None = None
+    make_env: Callable[[], EnvBase] | None = None
 
     def held_rows(self) -> TensorDictBase | None:
         """What the storing stages hold back right now, in the stored layout (windows cut
@@ -462,10 +465,40 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
 
     bar = tqdm(total=budget, initial=counters.transitions, unit="transition",
                desc=f"{recipe} {config.task} seed {config.seed}", disable=not progress)
+
+    def store(batch: TensorDictBase) -> None:
+        """Count what a collected batch did, shape its rewards (held back until final),
+        store both buffers, and owe its updates once learning has started."""
+        human = int(batch["next", keys.INTERVENTION].sum())
+        counters.transitions += batch.shape[0]
+        counters.human_transitions += human
+        counters.window_transitions += batch.shape[0]
+        counters.window_human += human
+        counters.episodes += int(batch["next", keys.DONE].sum())
+        bar.update(batch.shape[0])
+        bar.set_postfix(success=live["success"], interventions=(
+            f"{counters.window_human / max(counters.window_transitions, 1):.2f}"),
+            refresh=False)
+        ready = setup.shaper(format_transitions(batch))
+        if setup.n_step is not None:
+            ready = setup.n_step(ready)
+        setup.buffers.extend(ready.select(*STORED_KEYS))
+        if len(setup.buffers.online) >= config.learning_starts:
+            counters.update_debt += batch.shape[0] * config.utd_ratio
+
+    def update() -> None:
+        counters.update_debt -= 1
+        sample = setup.buffers.sample(config.batch_size).to(setup.device)
+        terms.append(setup.learner.update(sample))
+
     if not rows:
         evaluate_log_checkpoint()  # the starting point: the base policy alone (zero init)
     remaining = budget - counters.transitions
-    if remaining > 0:
+    if remaining > 0 and config.is_async():
+        report = _collect_and_learn_async(setup, config, remaining, store, update, counters,
+                                          rows, evaluate_log_checkpoint)
+        _atomic_write_text(folder.path / "actor.json", json.dumps(report, indent=2))
+    elif remaining > 0:
         collector = Collector(setup.env, setup.policy,
                               frames_per_batch=min(config.frames_per_batch, remaining),
                               total_frames=remaining, policy_device=setup.device,
@@ -473,30 +506,12 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
                               # the policy is feed-forward: it needs no InitTracker
                               auto_register_policy_transforms=False)
         for batch in collector:
-            # Collect: count what the batch did.
-            batch = batch[: budget - counters.transitions]
-            human = int(batch["next", keys.INTERVENTION].sum())
-            counters.transitions += batch.shape[0]
-            counters.human_transitions += human
-            counters.window_transitions += batch.shape[0]
-            counters.window_human += human
-            counters.episodes += int(batch["next", keys.DONE].sum())
-            bar.update(batch.shape[0])
-            bar.set_postfix(success=live["success"], interventions=(
-                f"{counters.window_human / max(counters.window_transitions, 1):.2f}"),
-                refresh=False)
-            # Store: the stored layout, shaped rewards (held back until final), both buffers.
-            ready = setup.shaper(format_transitions(batch))
-            if setup.n_step is not None:
-                ready = setup.n_step(ready)
-            setup.buffers.extend(ready.select(*STORED_KEYS))
+            # Collect, then shape and store both buffers.
+            store(batch[: budget - counters.transitions])
             # Update at the update-to-data ratio once learning has started.
-            if len(setup.buffers.online) >= config.learning_starts:
-                counters.update_debt += batch.shape[0] * config.utd_ratio
+            if counters.update_debt >= 1:
                 while counters.update_debt >= 1:
-                    counters.update_debt -= 1
-                    sample = setup.buffers.sample(config.batch_size).to(setup.device)
-                    terms.append(setup.learner.update(sample))
+                    update()
                 collector.update_policy_weights_()
             # Evaluate, log and checkpoint at fixed intervals.
             if counters.transitions >= counters.next_eval or counters.transitions >= budget:
@@ -510,6 +525,69 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
         setup.buffers.extend(held.select(*STORED_KEYS))
     bar.close()
     return rows
+
+
+def _collect_and_learn_async(setup: Setup, config: TrainConfig, remaining: int,
+                             store: Callable, update: Callable, counters: Counters,
+                             rows: list[dict], evaluate_log_checkpoint: Callable) -> dict:
+    """``learner_mode=async``: an actor process (``reshil.actor``) collects while this
+    process stores what arrives and updates continuously, at most ``utd_ratio`` updates
+    per stored transition (the same updates as sync mode, at the learner's own pace).
+    Weights go to the actor every ``weight_sync_every`` updates. Evaluations wait until the
+    learner has caught up with the data, so a row means what it means in sync mode.
+    Every transition the actor steps is stored: the check at the end raises if not.
+    Returns the actor's report (RUN_DIR/actor.json): transitions produced and received,
+    and its pacing statistics when it ran in real time."""
+    from reshil.actor import ActorFinished, ActorProcess
+
+    if setup.make_env is None:
+        raise ValueError("learner_mode=async needs the recipe's collection env factory "
+                         "(Setup.make_env)")
+    actor = ActorProcess(setup.make_env, setup.policy, total_frames=remaining,
+                         frames_per_batch=min(config.frames_per_batch, remaining),
+                         seed=config.seed, threads=config.threads)
+    first_index, received, finished = None, 0, None
+    updates_since_sync = 0
+    try:
+        while True:
+            # Store everything that has arrived; wait only when there is nothing to do.
+            idle = counters.update_debt < 1 and not (
+                counters.transitions >= counters.next_eval and finished is None)
+            item = actor.get(timeout=0.2 if idle else 0.0)
+            if isinstance(item, ActorFinished):
+                finished = item
+            elif item is not None:
+                index = item["next", keys.TRANSITION_INDEX].reshape(-1)
+                first_index = int(index[0]) if first_index is None else first_index
+                expected = torch.arange(first_index + received,
+                                        first_index + received + index.numel())
+                if not torch.equal(index, expected):
+                    raise RuntimeError(f"transitions from the actor arrived out of order or "
+                                       f"with a gap: got {index.tolist()}, expected "
+                                       f"{expected.tolist()}")
+                received += index.numel()
+                store(item)
+                continue  # drain the queue before updating
+            # Update, and sync weights to the actor at the configured period.
+            if counters.update_debt >= 1:
+                update()
+                updates_since_sync += 1
+                if updates_since_sync >= config.weight_sync_every:
+                    actor.publish(setup.policy)
+                    updates_since_sync = 0
+                continue
+            # Caught up: evaluate, log and checkpoint at fixed intervals.
+            if counters.transitions >= counters.next_eval or (
+                    finished is not None and rows[-1]["transitions"] < counters.transitions):
+                evaluate_log_checkpoint()
+            if finished is not None:
+                break
+    finally:
+        actor.close()
+    if finished.produced != received:
+        raise RuntimeError(f"the actor stepped {finished.produced} transitions but the "
+                           f"learner received {received}")
+    return {"produced": finished.produced, "received": received, "pacing": finished.pacing}
 
 
 def _evaluate_frozen(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,

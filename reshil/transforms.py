@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import Transform
+from torchrl.envs import Compose, Transform
 
 from reshil import keys
 
@@ -284,3 +284,47 @@ class InterventionTransform(Transform):
             shape=action.shape, dtype=action.dtype, device=action.device)
         observation_spec[keys.ACTION_EXECUTED] = action.clone()
         return observation_spec
+
+
+class TransitionCounter(Transform):
+    """Numbers the steps of an env: ``("next", "transition_index")`` is 0, 1, 2, ... over
+    the env's life (across episodes), and ``count`` is how many steps it took. A learner
+    fed by another process checks with it that every transition arrived once, in order.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=[], out_keys=[keys.TRANSITION_INDEX])
+        self.count = 0
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
+              ) -> TensorDictBase:
+        rows = next_tensordict.numel()
+        index = torch.arange(self.count, self.count + rows).reshape(
+            *next_tensordict.batch_size, 1)
+        self.count += rows
+        next_tensordict.set(keys.TRANSITION_INDEX, index)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+               ) -> TensorDictBase:
+        tensordict_reset.set(keys.TRANSITION_INDEX, torch.full(
+            (*tensordict_reset.batch_size, 1), -1, dtype=torch.long))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[keys.TRANSITION_INDEX] = Unbounded(
+            shape=(*observation_spec.shape, 1), dtype=torch.long,
+            device=observation_spec.device)
+        return observation_spec
+
+
+def find_transform(env, kind: type) -> Transform | None:
+    """The first transform of type ``kind`` in ``env``'s transforms (nested Composes too)."""
+    stack = [getattr(env, "transform", None)]
+    while stack:
+        part = stack.pop(0)
+        if isinstance(part, kind):
+            return part
+        if isinstance(part, Compose):
+            stack[:0] = list(part)
+    return None

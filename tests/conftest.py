@@ -6,7 +6,27 @@ import pytest
 import reshil_envs
 from reshil_envs.peg_in_hole import PegInHoleConfig
 
+from reshil import base_policy, demos
+from reshil.base_policy import ACTConfig
+
 PEG_TASKS = ("peg_in_hole_easy", "peg_in_hole_hard")
+TINY_ACT = ACTConfig(chunk_size=4, hidden_dim=32, nheads=4, num_encoder_layers=1,
+                     num_decoder_layers=1, latent_dim=8, iterations=5, batch_size=16)
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory):
+    """key=value overrides for a run of 60 transitions, evaluated every 30, on a tiny ACT."""
+    cache = tmp_path_factory.mktemp("cache")
+    dataset = cache / "peg_in_hole_easy" / "2demos-seed0" / "demos"
+    demos.collect("peg_in_hole_easy", episodes=2, seed=0, out=dataset)
+    data, metadata = demos.load_dataset(dataset)
+    path = base_policy.save_checkpoint(cache / "tiny_act.pt",
+                                       base_policy.pretrain(data, metadata, TINY_ACT))
+    return [f"base_checkpoint={path}", "n_demos=2", f"base_cache={cache}",
+            "budget_transitions_override=60", f"eval_every_minutes={30 / 420}",
+            "eval_episodes=2", "learning_starts=16", "hidden_sizes=32,32", "batch_size=16",
+            "utd_ratio=1"]
 
 
 @pytest.fixture(scope="module", params=PEG_TASKS)

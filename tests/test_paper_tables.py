@@ -13,7 +13,6 @@ import pytest
 from reshil.config import TrainConfig
 from reshil.train import RunFolder
 
-from test_train import tiny  # noqa: F401  (the module fixture: tiny ACT, 2 demos)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("paper_tables",

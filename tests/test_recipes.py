@@ -16,7 +16,6 @@ from reshil.config import TrainConfig
 from reshil.loss import SACLossNoEntropyBackup
 from reshil.networks import make_critic, make_gaussian_actor
 
-from test_train import tiny  # noqa: F401  (the module fixture: tiny ACT, 2 demos)
 
 
 def _run(capsys, tmp_path, recipe, overrides):

@@ -1,0 +1,71 @@
+"""The async learner (``learner_mode=async``): an actor process collects while the learner
+updates. No transition is lost, the updates are the sync mode's, the actor's pacing is
+reported, and an actor that fails says why."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+import reshil_recipes
+from reshil import keys, train
+from reshil.actor import ActorProcess
+from reshil.config import TrainConfig
+
+
+def _run(tiny, tmp_path, *overrides):
+    config = TrainConfig.from_overrides([*tiny, *overrides])
+    setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
+    rows = train.train(setup, config, tmp_path, recipe="res_hil", progress=False)
+    return setup, rows, json.loads((tmp_path / "actor.json").read_text())
+
+
+def test_every_transition_the_actor_stepped_reaches_the_buffers(tiny, tmp_path):
+    setup, rows, report = _run(tiny, tmp_path, "learner_mode=async")
+    assert report["produced"] == report["received"] == 60
+    assert len(setup.buffers.online) == 60  # the shaping's held rows flushed at the end
+    # the demo buffer grew by exactly the human transitions among them
+    online = setup.buffers.online[:60]
+    human = int(online[keys.INTERVENTION].sum())
+    demo_rows = len(setup.buffers.demo)
+    assert rows[-1]["transitions"] == 60 and rows[-1]["episodes"] >= 0
+    assert demo_rows == _demo_rows_at_start(tiny) + human
+    # utd 1 from the first batch after which online holds >= 16 rows: the same 50 updates
+    # as the sync run of test_train
+    assert rows[-1]["updates"] == 50
+
+
+def _demo_rows_at_start(tiny) -> int:
+    config = TrainConfig.from_overrides(tiny)
+    return len(reshil_recipes.RECIPES["res_hil"].build(config, progress=False).buffers.demo)
+
+
+def test_a_realtime_actor_reports_its_pacing(tiny, tmp_path):
+    _, rows, report = _run(tiny, tmp_path, "learner_mode=async", "realtime=on",
+                           "budget_transitions_override=20", f"eval_every_minutes={20 / 420}")
+    assert report["produced"] == 20
+    assert report["pacing"]["steps"] == 20 and report["pacing"]["median_s"] > 0
+
+
+def _broken_env():
+    raise RuntimeError("the robot is not plugged in")
+
+
+def test_an_actor_that_fails_raises_its_traceback_in_the_learner(tiny):
+    config = TrainConfig.from_overrides(tiny)
+    setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
+    actor = ActorProcess(_broken_env, setup.policy, frames_per_batch=10, total_frames=20,
+                         seed=0)
+    with pytest.raises(RuntimeError, match="the robot is not plugged in"):
+        while actor.get(timeout=60) is None:
+            pass
+
+
+def test_a_person_in_the_loop_means_async_and_realtime_and_never_sync():
+    assert TrainConfig(operator="keyboard").is_async()
+    assert TrainConfig(operator="spacemouse").is_realtime()
+    assert not TrainConfig().is_async() and not TrainConfig().is_realtime()
+    assert TrainConfig(learner_mode="async").is_async()
+    with pytest.raises(ValueError, match="learner_mode=sync would freeze the robot"):
+        TrainConfig(operator="keyboard", learner_mode="sync")
