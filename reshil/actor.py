@@ -113,7 +113,7 @@ def _actor_main(make_env, policy, staging, version, lock, out, frames_per_batch,
     from torchrl.collectors import Collector
 
     from reshil.realtime import RealTimePacing
-    from reshil.transforms import TransitionCounter, find_transform
+    from reshil.transforms import InterventionTransform, TransitionCounter, find_transform
 
     try:
         torch.set_num_threads(threads)
@@ -135,9 +135,13 @@ def _actor_main(make_env, policy, staging, version, lock, out, frames_per_batch,
                     weights = staging.clone()
                     seen = version.value
                 collector.update_policy_weights_(weights)
-        collector.shutdown()
         counter = find_transform(env, TransitionCounter)
         pacing = find_transform(env, RealTimePacing)
+        intervention = find_transform(env, InterventionTransform)
+        for operator in intervention.operators if intervention is not None else ():
+            if hasattr(operator, "close"):  # a viewer reads the physics: close it first
+                operator.close()
+        collector.shutdown()
         out.put(ActorFinished(produced=counter.count if counter is not None else -1,
                               pacing=pacing.stats() if pacing is not None else None))
     except BaseException:  # noqa: BLE001 - reported to the learner, which raises it

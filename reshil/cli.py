@@ -308,7 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "Insert/Delete, Home/End and [ / ] rotate; Enter toggles holding "
                     "control. Needs a display.")
     record_parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
-    record_parser.add_argument("--device", required=True, choices=["keyboard", "spacemouse"])
+    record_parser.add_argument("--device", required=True,
+                               choices=["keyboard", "spacemouse", "gamepad"])
     record_parser.add_argument("--n", type=int, default=20,
                                help="successful demonstrations to record (default: 20)")
     record_parser.add_argument("--seed", type=int, default=0,
@@ -332,7 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "control. SpaceMouse: needs hidapi (pip install -e \".[devices]\"). "
                     "Needs a display (a desktop, or xvfb-run).")
     teleop_parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
-    teleop_parser.add_argument("--device", required=True, choices=["keyboard", "spacemouse"])
+    teleop_parser.add_argument("--device", required=True,
+                               choices=["keyboard", "spacemouse", "gamepad"])
     teleop_parser.add_argument("--episodes", type=int, default=5,
                                help="episodes to drive (default: 5)")
     teleop_parser.add_argument("--seed", type=int, default=0,

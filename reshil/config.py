@@ -22,7 +22,7 @@ import typing
 from typing import Any, Literal
 
 TRANSITIONS_PER_MINUTE = 420  # 7 Hz control: the paper counts its budgets in minutes
-PERSON_OPERATORS = ("keyboard", "spacemouse")  # operators that are a person at a device
+PERSON_OPERATORS = ("keyboard", "spacemouse", "gamepad")  # a person at a device
 
 
 def _field(default: Any, doc: str) -> Any:
@@ -41,10 +41,10 @@ class TrainConfig:
               "uses 20 for peg-in-hole easy and 45 for the other tasks")
     budget_transitions_override: int = _field(
         0, "budget in transitions; when > 0 it replaces budget_minutes")
-    operator: Literal["sim", "none", "keyboard", "spacemouse"] = _field(
-        "sim", "who intervenes: the simulated operator, nobody, or a person at the keyboard "
-               "or with a SpaceMouse, watching the MuJoCo viewer (README: Putting a human "
-               "in the loop)")
+    operator: Literal["sim", "none", "keyboard", "spacemouse", "gamepad"] = _field(
+        "sim", "who intervenes: the simulated operator, nobody, or a person at the keyboard, "
+               "with a SpaceMouse or a gamepad, watching the MuJoCo viewer (README: Putting "
+               "a human in the loop)")
 
     # The base policy
     base_checkpoint: str = _field(

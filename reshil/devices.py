@@ -21,7 +21,8 @@
 A device reports a ``DeviceState`` in its own units; ``DeviceMapping`` says how those map
 to the robot's six action axes. The SpaceMouse reads HID reports through ``hidapi``
 (``pip install -e ".[devices]"``); the keyboard reads the key events of MuJoCo's passive
-viewer (``reshil.teleop``).
+viewer (``reshil.teleop``); a gamepad goes through pygame's SDL joysticks
+(``pip install -e ".[gamepad]"``).
 """
 
 from __future__ import annotations
@@ -171,6 +172,10 @@ class DeviceOperator:
             return None
         human = self.mapping.action(state)
         return np.clip((1.0 - self._weight) * proposed + self._weight * human, -1.0, 1.0)
+
+    def close(self) -> None:
+        """Closes the device (and the viewer a ``WatchedDevice`` holds)."""
+        self.device.close()
 
     def _safe_stop(self, reason: str) -> np.ndarray:
         if not self.disconnected:
@@ -363,6 +368,69 @@ class Keyboard:
         pass
 
 
+# ---------------------------------------------------------------------------- gamepad
+
+def gamepad_mapping(*, deadband: float = 0.15, speed: float = 0.7,
+                    handover_steps: int = 3) -> DeviceMapping:
+    """A gamepad's axes run over [-1, 1]; sticks drift at rest, hence a 0.15 dead-band.
+    ``speed`` is the action at full deflection."""
+    return DeviceMapping(deadband=deadband, scale=(speed / (1.0 - deadband),) * 6,
+                         handover_steps=handover_steps)
+
+
+class Gamepad:
+    """A gamepad through pygame's SDL joystick API (``pip install -e ".[gamepad]"``), in
+    the standard (Xbox) layout: left stick moves in x / y, the triggers up (right) and
+    down (left), the right stick tilts about x / y, the shoulder buttons turn about z.
+    Any face button (A, B, X, Y) takes over holding still.
+
+    Args:
+      index: which joystick.
+      pygame_module: the ``pygame`` module (tests pass a fake one).
+    """
+
+    name = "gamepad"
+    AXES = {"left_x": 0, "left_y": 1, "left_trigger": 2, "right_x": 3, "right_y": 4,
+            "right_trigger": 5}
+    BUTTONS = {"a": 0, "b": 1, "x": 2, "y": 3, "left_shoulder": 4, "right_shoulder": 5}
+
+    def __init__(self, index: int = 0, *, pygame_module=None) -> None:
+        if pygame_module is None:
+            try:
+                import pygame as pygame_module
+            except ImportError as error:
+                raise DeviceUnavailable('the gamepad needs pygame: pip install -e ".[gamepad]"') \
+                    from error
+        self._pygame = pygame_module
+        self._pygame.joystick.init()
+        if self._pygame.joystick.get_count() <= index:
+            raise DeviceUnavailable(f"no gamepad {index} found "
+                                    f"({self._pygame.joystick.get_count()} connected)")
+        self._stick = self._pygame.joystick.Joystick(index)
+        self._stick.init()
+
+    def read(self) -> DeviceState:
+        try:
+            self._pygame.event.pump()
+            if not self._stick.get_init():
+                raise DeviceDisconnected("the gamepad was disconnected")
+            axis, button = self._stick.get_axis, self._stick.get_button
+            a, b = self.AXES, self.BUTTONS
+            trigger = lambda name: (axis(a[name]) + 1.0) / 2.0  # noqa: E731 - rests at -1
+            motion = np.array([
+                axis(a["left_x"]), -axis(a["left_y"]),
+                trigger("right_trigger") - trigger("left_trigger"),
+                -axis(a["right_y"]), axis(a["right_x"]),
+                float(button(b["right_shoulder"])) - float(button(b["left_shoulder"]))])
+            buttons = tuple(bool(button(b[name])) for name in ("a", "b", "x", "y"))
+        except self._pygame.error as error:
+            raise DeviceDisconnected(f"gamepad read failed: {error}") from error
+        return DeviceState(motion=motion, buttons=buttons)
+
+    def close(self) -> None:
+        self._stick.quit()
+
+
 __all__ = ["AXES", "Device", "DeviceDisconnected", "DeviceUnavailable", "DeviceMapping", "DeviceOperator",
-           "DeviceState", "GLFW_KEYS", "KEYBOARD_BINDINGS", "Keyboard", "SpaceMouse",
-           "SpaceMouseReports", "keyboard_mapping", "spacemouse_mapping"]
+           "DeviceState", "GLFW_KEYS", "Gamepad", "KEYBOARD_BINDINGS", "Keyboard", "SpaceMouse",
+           "SpaceMouseReports", "gamepad_mapping", "keyboard_mapping", "spacemouse_mapping"]

@@ -4,9 +4,11 @@ A person watching the robot needs it to move at the rate the policy was trained 
 paper's 7 Hz), and a real robot needs its commands on time. ``RealTimePacing`` is an env
 transform whose inverse path, the last thing before an action is executed, waits for the
 step's deadline. Deadlines lie on a fixed grid (``start + k / hz``), so a short delay in
-one step does not push the following ones back. A step that starts after its deadline
-(plus ``tolerance_s``) is *late*: it is still executed, never dropped, it is logged with
-how late it was, and the grid restarts from it (no burst of catch-up steps).
+one step does not push the following ones back: the next step comes on time. A step that
+starts more than ``tolerance_s`` after its deadline is *late*: it is still executed, never
+dropped, and it is logged with how late it was. One that is behind by half a period or
+more restarts the grid from itself, so a stall is never followed by a burst of catch-up
+steps.
 
 Each step reports, under ``next``, when it started (``step_started_s``, on the system's
 monotonic clock, which every process of a machine shares) and whether it was late
@@ -33,15 +35,16 @@ log = logging.getLogger("reshil.realtime")
 
 class Ticker:
     """Deadlines on a grid at ``hz``: ``wait()`` sleeps until the next one and returns
-    (start time, late). A late tick restarts the grid from itself.
+    (start time, late). A tick behind by half a period or more restarts the grid.
 
     Args:
       hz: the rate.
-      tolerance_s: a tick starting later than this past its deadline is late.
+      tolerance_s: a tick starting later than this past its deadline is late (logged);
+        10 ms is 7% of a 7 Hz period.
       clock, sleep: seconds and a sleep (tests pass fake ones).
     """
 
-    def __init__(self, hz: float, *, tolerance_s: float = 0.002,
+    def __init__(self, hz: float, *, tolerance_s: float = 0.01,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep) -> None:
         if not hz > 0:
@@ -66,11 +69,13 @@ class Ticker:
         if self._deadline - now > 0:
             self._sleep(self._deadline - now)
             now = self._clock()
-        late = now - self._deadline > self.tolerance_s
+        behind = now - self._deadline
+        late = behind > self.tolerance_s
         if late:
             self.late_ticks += 1
             log.warning("step %d started %.1f ms after its deadline (%.0f Hz); executed late",
-                        self.ticks, 1e3 * (now - self._deadline), 1.0 / self.period)
+                        self.ticks, 1e3 * behind, 1.0 / self.period)
+        if behind >= self.period / 2:
             self._deadline = now  # restart the grid here: no catch-up burst
         if self._last is not None:
             self.periods.append(now - self._last)
@@ -95,7 +100,7 @@ class RealTimePacing(Transform):
       tolerance_s, clock, sleep: as ``Ticker``.
     """
 
-    def __init__(self, hz: float, *, tolerance_s: float = 0.002,
+    def __init__(self, hz: float, *, tolerance_s: float = 0.01,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep) -> None:
         super().__init__(in_keys=[], out_keys=[keys.STEP_STARTED, keys.STEP_LATE])

@@ -206,11 +206,9 @@ class RobotEnv(EnvBase):
 
 def _serve(task: str, seed: int, address, authkey: bytes, ready) -> None:
     """The 'robot': a simulated task answering commands over a socket."""
-    import reshil_envs
+    from reshil.tasks import FailureReason, load, observation_keys
 
-    from reshil.tasks import observation_keys
-
-    env = reshil_envs.load(task, seed=seed)
+    env = load(task, seed=seed)
     names = observation_keys(env)
     controller = env.task.controller_settings
     with Listener(address, authkey=authkey) as listener:
@@ -239,7 +237,7 @@ def _serve(task: str, seed: int, address, authkey: bytes, ready) -> None:
                     task_ = env.task
                     connection.send(({k: timestep.observation[k] for k in names},
                                      float(timestep.reward or 0.0), bool(task_.success),
-                                     task_.failure != reshil_envs.FailureReason.NONE
+                                     task_.failure != FailureReason.NONE
                                      and not task_.success))
     env.close()
 
@@ -257,10 +255,10 @@ class RemoteSimRobot:
 
     def __init__(self, task: str = "peg_in_hole_easy", *, seed: int = 0,
                  limits: SafetyLimits | None = None) -> None:
-        import reshil_envs
+        from reshil import tasks
 
-        probe = reshil_envs.load(task, seed=seed)
-        low, high, _ = probe.task._controller_bounds(probe.physics)
+        probe = tasks.load(task, seed=seed)
+        low, high = tasks.workspace(probe)
         probe.close()
         self.limits = limits or SafetyLimits(tuple(low), tuple(high))
         context = mp.get_context("spawn")

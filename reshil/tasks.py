@@ -129,6 +129,18 @@ def composer_env_of(env) -> reshil_envs.Environment:
     return base._env
 
 
+def demonstration_configs(env: reshil_envs.Environment, seed: int):
+    """The endless stream of demonstration configurations of ``seed`` (apart from the
+    evaluation configurations), for a ``load`` environment."""
+    return reshil_envs.demonstration_configs(env, seed)
+
+
+def workspace(env: reshil_envs.Environment) -> tuple[np.ndarray, np.ndarray]:
+    """The box (low, high corners, world frame, m) the task's controller keeps the TCP in."""
+    low, high, _ = env.task._controller_bounds(env.physics)
+    return low, high
+
+
 def evaluation_configs(env, n: int, seed: int) -> list:
     """The ``n`` fixed evaluation configurations of ``seed`` for a ``make_env`` env (the
     same list ``evaluate`` and every training run use)."""
@@ -414,5 +426,6 @@ def summarise(results: list, **context) -> dict:
 
 __all__ = ["ComposerEnv", "GymnasiumEnv", "INFO_KEYS", "OBSERVATION_KEY", "POLICY_NAMES",
            "SimulatedOperator", "check_task_name", "collect_demonstrations", "composer_env_of",
-           "evaluation_configs", "flatten_observation", "evaluate", "load", "make_env", "make_policy",
-           "observation_keys", "set_next_config", "summarise", "task_names"]
+           "demonstration_configs", "evaluation_configs", "flatten_observation", "evaluate",
+           "load", "make_env", "make_policy", "observation_keys", "set_next_config",
+           "summarise", "task_names", "workspace"]

@@ -22,12 +22,13 @@ from typing import Callable
 import numpy as np
 
 from reshil.devices import (DeviceDisconnected, DeviceOperator, DeviceState, DeviceUnavailable,
-                            Keyboard, SpaceMouse, keyboard_mapping, spacemouse_mapping)
+                            Gamepad, Keyboard, SpaceMouse, gamepad_mapping, keyboard_mapping,
+                            spacemouse_mapping)
 from reshil.config import TRANSITIONS_PER_MINUTE
 from reshil.realtime import Ticker
 
 CONTROL_HZ = TRANSITIONS_PER_MINUTE / 60  # the paper's 7 Hz
-DEVICES = ("keyboard", "spacemouse")
+DEVICES = ("keyboard", "spacemouse", "gamepad")
 
 
 def open_viewer(physics, *, key_callback: Callable[[int], None] | None = None):
@@ -87,6 +88,8 @@ def make_device(kind: str):
         return keyboard, keyboard_mapping(), keyboard.on_key
     if kind == "spacemouse":
         return SpaceMouse(), spacemouse_mapping(), None
+    if kind == "gamepad":
+        return Gamepad(), gamepad_mapping(), None
     raise ValueError(f"unknown device {kind!r}; devices: {', '.join(DEVICES)}")
 
 
@@ -137,39 +140,37 @@ def _episodes(env, operator: DeviceOperator, configs, *, episodes: int, ticker: 
 def drive(task: str, kind: str, *, episodes: int, seed: int,
           report: Callable[[int, dict], None] | None = None) -> list[dict]:
     """``reshil teleop``: a person drives ``task`` with device ``kind`` in the viewer."""
-    import reshil_envs
-
     from reshil import tasks
 
     tasks.check_task_name(task)
     env = tasks.load(task, seed=seed)
     operator = person_operator(kind, env.physics)
     try:
-        return _episodes(env, operator, reshil_envs.demonstration_configs(env, seed),
+        return _episodes(env, operator, tasks.demonstration_configs(env, seed),
                          episodes=episodes, ticker=Ticker(CONTROL_HZ), report=report)
     finally:
-        operator.device.close()
+        operator.close()
 
 
 def record(task: str, kind: str, *, episodes: int, seed: int, out, overwrite: bool = False,
            report: Callable[[int, dict], None] | None = None,
-           operator: DeviceOperator | None = None, ticker: Ticker | None = None):
+           make_operator: Callable[[object], DeviceOperator] | None = None,
+           ticker: Ticker | None = None):
     """``reshil demos record``: teleoperated demonstrations into a dataset (the scripted
     demonstrator's format; ``metadata["demonstrator"]`` says a person made them).
     Episodes continue until ``episodes`` of them succeeded (at most 5x as many tries).
-    ``operator`` and ``ticker`` replace the viewer's person and the 7 Hz clock (tests)."""
+    ``make_operator(env)`` and ``ticker`` replace the viewer's person and the 7 Hz clock
+    (tests)."""
     import reshil
-    import reshil_envs
-
     from reshil import demos, tasks
 
     tasks.check_task_name(task)
     out = demos.check_output(out, overwrite=overwrite)  # fail before the person's time
     env = tasks.load(task, seed=seed)
-    if operator is None:
-        operator = person_operator(kind, env.physics)
+    operator = (make_operator(env) if make_operator is not None
+                else person_operator(kind, env.physics))
     ticker = ticker or Ticker(CONTROL_HZ)
-    configs = reshil_envs.demonstration_configs(env, seed)
+    configs = tasks.demonstration_configs(env, seed)
     columns = collections.defaultdict(list)
     kept = []
 
@@ -192,7 +193,7 @@ def record(task: str, kind: str, *, episodes: int, seed: int, out, overwrite: bo
                       report=report)
             attempts += 1
     finally:
-        operator.device.close()
+        operator.close()
     data = demos.build_dataset({name: np.asarray(values) for name, values in columns.items()})
     metadata = {
         "schema": demos.SCHEMA, "task": task, "seed": seed, "episodes": episodes,

@@ -4,7 +4,12 @@ keys, and the viewer-watching wrapper (the window's logic, without a window)."""
 
 from __future__ import annotations
 
+import os
+import shutil
 import struct
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -324,3 +329,161 @@ def test_a_device_operator_drives_a_task_through_the_intervention_transform():
     assert flags == [False, True, True, False]
     np.testing.assert_allclose(executed, [0.3, 1.0, 1.0, 0.3], rtol=1e-6)
     env.close()
+
+
+# ---------------------------------------------------------------------------- recording
+
+class ExpertHands:
+    """A person who moves the device exactly as the scripted expert would act."""
+
+    name = "expert hands"
+
+    def __init__(self, env) -> None:
+        import reshil_envs
+
+        self._expert = reshil_envs.make_expert(env)
+
+    def read(self) -> DeviceState:
+        return DeviceState(motion=np.asarray(self._expert(), dtype=float))
+
+    def close(self) -> None:
+        pass
+
+
+def test_teleoperated_demos_are_recorded_in_the_scripted_dataset_format(tmp_path):
+    from reshil import demos, teleop
+    from reshil.realtime import Ticker
+
+    from test_realtime import FakeTime
+
+    clock = FakeTime()
+    mapping = DeviceMapping(deadband=0.0, scale=(1.0,) * 6, handover_steps=1)
+    path, metadata = teleop.record(
+        "peg_in_hole_easy", "keyboard", episodes=2, seed=0, out=tmp_path / "demos",
+        make_operator=lambda env: DeviceOperator(ExpertHands(env), mapping),
+        ticker=Ticker(7.0, clock=clock.clock, sleep=clock.sleep))
+    data, loaded = demos.load_dataset(path)
+    assert loaded["episodes"] == loaded["attempts"] == 2  # the expert's hands succeed
+    assert loaded["demonstrator"]["kind"] == "person"
+    assert loaded["demonstrator"]["device"] == "keyboard"
+    assert data.shape[0] == loaded["transitions"] and int(data["episode"].max()) == 1
+    assert bool(data["next", "terminated"][-1]) and data["next", "terminated"].sum() == 2
+    info = demos.summary(path)  # `reshil demos info` reads it like a scripted dataset
+    assert info["episodes"] == 2
+    # paced: one tick per step, 1/7 s apart within each episode (resets are not paced)
+    steps = data.shape[0]
+    assert clock.now == pytest.approx(100.0 + (steps - loaded["attempts"]) / 7)
+
+
+def test_teleop_without_a_display_is_a_clear_cli_error(monkeypatch, capsys):
+    from reshil import cli
+
+    monkeypatch.setenv("DISPLAY", "")
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["teleop", "--task", "peg_in_hole_easy", "--device", "keyboard"])
+    assert exit_info.value.code == 2
+    assert "needs one: run on a desktop, or under xvfb-run" in capsys.readouterr().err
+
+
+VIEWER_SCRIPT = r"""
+import subprocess, time
+import numpy as np
+from reshil import tasks, teleop
+from reshil.devices import GLFW_KEYS
+env = tasks.load("peg_in_hole_easy", seed=0)
+env.reset()
+operator = teleop.person_operator("keyboard", env.physics)
+assert operator(None, np.zeros(6)) is None
+time.sleep(1.0)
+window = subprocess.run(["xdotool", "search", "--name", "MuJoCo"], capture_output=True,
+                        text=True, check=True).stdout.split()[0]
+subprocess.run(["xdotool", "windowfocus", window], check=True)
+subprocess.run(["xdotool", "key", "Up"], check=True)  # a real X key event
+time.sleep(0.3)
+action = operator(None, np.zeros(6))
+env.step(action)
+operator.device.viewer.close()
+time.sleep(0.3)
+held = operator(None, np.zeros(6))
+print("ACTION", action.tolist(), "HELD", held.tolist())
+"""
+
+
+@pytest.mark.skipif(not (shutil.which("Xvfb") and shutil.which("xdotool")),
+                    reason="needs Xvfb and xdotool (apt-get install xvfb xdotool)")
+def test_the_keyboard_drives_the_real_viewer_on_a_virtual_display(tmp_path):
+    display = ":%d" % (90 + os.getpid() % 100)
+    server = subprocess.Popen(["Xvfb", display, "-screen", "0", "800x600x24"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        result = subprocess.run([sys.executable, "-c", VIEWER_SCRIPT], capture_output=True,
+                                text=True, timeout=120, env={**os.environ, "DISPLAY": display})
+    finally:
+        server.terminate()
+        server.wait()
+    assert result.returncode == 0, result.stderr[-2000:]
+    line = [row for row in result.stdout.splitlines() if row.startswith("ACTION")][0]
+    # Up: +x at the keyboard's default speed, through the take-over cross-fade (2 steps)
+    assert "ACTION [0.25, 0.0, 0.0, 0.0, 0.0, 0.0]" in line
+    assert line.endswith("HELD [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]")
+
+
+# ---------------------------------------------------------------------------- gamepad
+
+class FakePygame:
+    """The parts of pygame a ``Gamepad`` uses, with one scripted joystick."""
+
+    class error(Exception):
+        pass
+
+    def __init__(self, axes, buttons, connected=1) -> None:
+        self.axes, self.buttons, self.connected = axes, buttons, connected
+        fake = self
+
+        class Joystick:
+            def __init__(self, index):
+                self.alive = True
+
+            def init(self):
+                pass
+
+            def get_init(self):
+                return self.alive
+
+            def get_axis(self, i):
+                return fake.axes[i]
+
+            def get_button(self, i):
+                return fake.buttons[i]
+
+            def quit(self):
+                self.alive = False
+
+        class joystick:  # noqa: N801 - pygame's module name
+            init = staticmethod(lambda: None)
+            get_count = staticmethod(lambda: fake.connected)
+
+        joystick.Joystick = Joystick
+        self.joystick = joystick
+        self.event = type("event", (), {"pump": staticmethod(lambda: None)})
+
+
+def test_gamepad_sticks_triggers_and_buttons_map_to_the_six_axes():
+    from reshil.devices import Gamepad, gamepad_mapping
+
+    pygame = FakePygame(axes=[0.5, -1.0, -1.0, 0.0, 0.25, 1.0], buttons=[0, 0, 0, 0, 1, 0])
+    pad = Gamepad(pygame_module=pygame)
+    state = pad.read()
+    # left x, -left y, right trigger - left trigger, -right y, right x, RB - LB
+    np.testing.assert_allclose(state.motion, [0.5, 1.0, 1.0, -0.25, 0.0, -1.0])
+    operator = DeviceOperator(pad, gamepad_mapping(deadband=0.15, speed=0.85,
+                                                   handover_steps=1))
+    np.testing.assert_allclose(operator(None, PROPOSED),
+                               [0.35, 0.85, 0.85, -0.1, 0.0, -0.85])
+    pad.close()  # the stick reports itself gone: a safe stop
+    np.testing.assert_array_equal(operator(None, PROPOSED), np.zeros(6))
+    assert "gamepad was disconnected" in operator.message
+    with pytest.raises(DeviceUnavailable, match="no gamepad 0 found"):
+        Gamepad(pygame_module=FakePygame([0.0] * 6, [0] * 6, connected=0))

@@ -52,6 +52,17 @@ def test_a_late_tick_is_executed_logged_and_restarts_the_grid(caplog):
     assert ticker.stats()["late_steps"] == 1 and ticker.stats()["steps"] == 3
 
 
+def test_a_slightly_late_tick_is_logged_and_the_next_one_is_back_on_the_grid():
+    time = FakeTime()
+    ticker = Ticker(4.0, clock=time.clock, sleep=time.sleep)
+    ticker.wait()
+    time.now += 0.27  # 20 ms past the next deadline: late, but less than half a period
+    assert ticker.wait() == (pytest.approx(100.27), True)
+    assert ticker.wait() == (pytest.approx(100.5), False)
+    time.now += 0.255  # 5 ms: within the 10 ms tolerance, on time
+    assert ticker.wait()[1] is False and ticker.late_ticks == 1
+
+
 def test_pacing_transform_reports_start_times_and_does_not_pace_resets():
     time = FakeTime()
     env = tasks.make_env("peg_in_hole_easy", seed=0)
