@@ -69,11 +69,27 @@ def base_checkpoint(task: str, n_demos: int, seed: int, cache: str | pathlib.Pat
     return base_policy.save_checkpoint(path, checkpoint)
 
 
+def demo_dataset(config: TrainConfig, *, progress: bool = True) -> pathlib.Path:
+    """The run's demonstrations: ``config.demos`` (a dataset of the run's task, e.g.
+    teleoperated with ``reshil demos record``), or the scripted demonstrator's, cached."""
+    if not config.demos:
+        return demonstrations(config.task, config.n_demos, config.seed, config.base_cache,
+                              progress=progress)
+    _, metadata = demos.load_dataset(config.demos)  # clear errors for what is not one
+    if metadata["task"] != config.task:
+        raise ValueError(f"demos={config.demos} holds {metadata['task']} demonstrations, "
+                         f"not {config.task}")
+    return pathlib.Path(config.demos)
+
+
 def resolve_base(config: TrainConfig, *, progress: bool = True
                  ) -> tuple[pathlib.Path, pathlib.Path]:
     """(base checkpoint, demo dataset) for a run: given, or made and cached."""
-    dataset = demonstrations(config.task, config.n_demos, config.seed, config.base_cache,
-                             progress=progress)
+    dataset = demo_dataset(config, progress=progress)
+    if config.demos and not config.base_checkpoint:
+        raise ValueError(f"demos={config.demos} needs the base policy trained on them: run "
+                         f"`reshil pretrain --task {config.task} --demos {config.demos} "
+                         "--out CKPT` and pass base_checkpoint=CKPT")
     if config.base_checkpoint:
         path = pathlib.Path(config.base_checkpoint)
         base_policy.load_checkpoint(path, task=config.task)  # fail early, clearly
@@ -182,5 +198,6 @@ def _bar(total: int, desc: str, unit: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit=unit, disable=not enabled)
 
 
-__all__ = ["CollectionEnv", "FrozenBase", "base_checkpoint", "cache_cell", "demo_transitions",
-           "demonstrations", "envs", "frozen_base", "make_operator", "nobody", "resolve_base"]
+__all__ = ["CollectionEnv", "FrozenBase", "base_checkpoint", "cache_cell", "demo_dataset",
+           "demo_transitions", "demonstrations", "envs", "frozen_base", "make_operator",
+           "nobody", "resolve_base"]

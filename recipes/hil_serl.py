@@ -34,7 +34,7 @@ from reshil.networks import make_critic, make_gaussian_actor
 from reshil.shaping import InterventionRewardShaper, ShapingConfig
 from reshil.train import SACLearner, Setup, resolve_device, seed_everything
 
-from .common import demo_transitions, demonstrations, envs
+from .common import demo_dataset, demo_transitions, envs
 
 ACTION_DIM = 6
 
@@ -49,8 +49,7 @@ DEFAULTS: dict = {
 
 def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     device = resolve_device(config.device)
-    dataset = demonstrations(config.task, config.n_demos, config.seed, config.base_cache,
-                             progress=progress)
+    dataset = demo_dataset(config, progress=progress)
     seed_everything(config.seed)
 
     environments = envs(config, functools.partial(ZeroBasePolicy, ACTION_DIM))

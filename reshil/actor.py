@@ -126,7 +126,10 @@ def _actor_main(make_env, policy, staging, version, lock, out, frames_per_batch,
         collector = Collector(env, policy, frames_per_batch=frames_per_batch,
                               total_frames=total_frames, env_device="cpu",
                               storing_device="cpu", auto_register_policy_transforms=False)
+        parent = mp.parent_process()
         for batch in collector:
+            if parent is not None and not parent.is_alive():
+                break  # the learner is gone: stop stepping (nobody would store it)
             # Bytes, not shared-memory tensors: the learner may read a batch after this
             # process has reused or freed its memory (or exited).
             out.put(pickle.dumps(batch.clone()))

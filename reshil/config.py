@@ -51,6 +51,10 @@ class TrainConfig:
         "", "ACT checkpoint (`reshil pretrain`); empty: collect n_demos demos and pretrain "
             "one, cached under base_cache by task, seed and n_demos")
     n_demos: int = _field(20, "demonstrations for the base policy and the demo buffer")
+    demos: str = _field(
+        "", "a demonstration dataset for the demo buffer (e.g. your own, `reshil demos "
+            "record`), with base_checkpoint trained on it; empty: n_demos scripted demos, "
+            "cached under base_cache")
     base_cache: str = _field("runs/base_policy", "cache folder for made base policies")
     base_iterations_per_demo: int = _field(
         100, "ACT pretraining iterations per demonstration when one is made (the same "

@@ -5,12 +5,14 @@ reported, and an actor that fails says why."""
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
+import torch
 
 import reshil_recipes
 from reshil import keys, train
-from reshil.actor import ActorProcess
+from reshil.actor import ActorFinished, ActorProcess
 from reshil.config import TrainConfig
 
 
@@ -69,3 +71,27 @@ def test_a_person_in_the_loop_means_async_and_realtime_and_never_sync():
     assert TrainConfig(learner_mode="async").is_async()
     with pytest.raises(ValueError, match="learner_mode=sync would freeze the robot"):
         TrainConfig(operator="keyboard", learner_mode="sync")
+
+
+def test_published_weights_reach_the_actor_between_batches(tiny):
+    config = TrainConfig.from_overrides([*tiny, "exploration_noise=0"])
+    setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
+    actor = ActorProcess(setup.make_env, setup.policy, frames_per_batch=5, total_frames=40,
+                         seed=0)
+    batches = []
+    try:
+        while not batches:
+            batch = actor.get(timeout=60)
+            batches += [batch] if batch is not None else []
+        assert batches[0][keys.ACTION_RESIDUAL].abs().max() == 0  # zero init
+        with torch.no_grad():
+            setup.actor.module.mlp[-1].bias.fill_(0.5)  # a residual of tanh(0.5) everywhere
+        actor.publish(setup.policy)
+        while (item := actor.get(timeout=60)) is None or not isinstance(item, ActorFinished):
+            if item is not None:
+                batches.append(item)
+    finally:
+        actor.close()
+    residuals = [float(b[keys.ACTION_RESIDUAL].mean()) for b in batches]
+    assert residuals[-1] == pytest.approx(math.tanh(0.5), abs=1e-5), residuals
+    assert sum(len(b) for b in batches) == 40

@@ -20,6 +20,12 @@ def test_loss_example_runs(capsys):
     assert "critic" in capsys.readouterr().out
 
 
+def test_robot_example_runs(capsys):
+    exec(compile(_block_after("robot-example", "python"), "README.md", "exec"),
+         {"__name__": "__main__"})
+    assert "late steps" in capsys.readouterr().out
+
+
 def test_ci_runs_the_readme_test_command():
     command = _block_after("test-command", "bash").strip()
     assert "pytest" in command

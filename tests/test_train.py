@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import reshil_recipes
-from reshil import cli, train
+from reshil import cli, demos, train
 from reshil.config import TrainConfig
 
 def _train(capsys, *argv):
@@ -153,3 +153,21 @@ def test_same_seed_runs_give_identical_metrics(tiny, tmp_path, capsys):
         rows.append([{k: v for k, v in r.items() if k != "wall_s"}
                      for r in _metrics(tmp_path / name)])
     assert rows[0] == rows[1]
+
+
+def test_your_own_demos_fill_the_demo_buffer_and_need_their_base(tiny, tmp_path):
+    own = tmp_path / "own"
+    demos.collect("peg_in_hole_easy", episodes=1, seed=5, out=own)
+    data, _ = demos.load_dataset(own)
+    config = TrainConfig.from_overrides([*tiny, f"demos={own}"])
+    setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
+    assert len(setup.buffers.demo) == data.shape[0]
+    no_base = [item for item in tiny if not item.startswith("base_checkpoint=")]
+    with pytest.raises(ValueError, match="needs the base policy trained on them"):
+        reshil_recipes.RECIPES["res_hil"].build(
+            TrainConfig.from_overrides([*no_base, f"demos={own}"]), progress=False)
+    other = tmp_path / "hard"
+    demos.collect("peg_in_hole_hard", episodes=1, seed=0, out=other)
+    with pytest.raises(ValueError, match="holds peg_in_hole_hard demonstrations"):
+        reshil_recipes.RECIPES["res_hil"].build(
+            TrainConfig.from_overrides([*tiny, f"demos={other}"]), progress=False)
