@@ -1,5 +1,7 @@
-"""Updates per second of the Res-HIL learner: ``TD3BCResidualLoss`` against a plain-PyTorch
-update of the same networks and the same math, measured in one run.
+"""Updates per second of the Res-HIL learner: ``TD3BCResidualLoss`` (its two critics
+evaluated with ``torch.vmap``, TorchRL's default, or in a plain loop, ``deactivate_vmap``)
+against a plain-PyTorch update of the same networks and the same math, measured in one
+run.
 
 One update = critic step (both critics, MSE, grad-norm clip 10), and every ``policy_delay``
 updates an actor step (-Q1 + residual penalty + masked BC, clip 1) and a soft target update.
@@ -47,12 +49,13 @@ def make_batches(count: int, batch: int, observation_dim: int, action_dim: int) 
 
 
 class TorchRLLearner:
-    def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
+    def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...], *,
+                 deactivate_vmap: bool = False) -> None:
         self.loss = TD3BCResidualLoss(
             make_residual_actor(observation_dim, action_dim, hidden=hidden),
             make_critic(observation_dim, action_dim, hidden=hidden), bounds=(-1.0, 1.0),
             gamma=GAMMA, lambda_res=LAMBDA_RES, lambda_bc=LAMBDA_BC,
-            policy_noise=NOISE, noise_clip=NOISE_CLIP)
+            policy_noise=NOISE, noise_clip=NOISE_CLIP, deactivate_vmap=deactivate_vmap)
         self.actor_params = list(self.loss.actor_network_params.values(True, True))
         self.critic_params = list(self.loss.qvalue_network_params.values(True, True))
         self.actor_opt = torch.optim.Adam(self.actor_params, lr=3e-4)
@@ -155,15 +158,21 @@ def main() -> None:
     hidden = tuple(args.hidden)
     batches = make_batches(32, args.batch, args.observation_dim, args.action_dim)
     torchrl = TorchRLLearner(args.observation_dim, args.action_dim, hidden)
+    looped = TorchRLLearner(args.observation_dim, args.action_dim, hidden,
+                            deactivate_vmap=True)
     plain = PlainLearner(args.observation_dim, args.action_dim, hidden)
-    ours, theirs, ratios = [], [], []
-    for _ in range(args.repeats):  # interleaved: both see the same machine load
+    ours, loops, theirs, ratios, loop_ratios = [], [], [], [], []
+    for _ in range(args.repeats):  # interleaved: all see the same machine load
         ours.append(rate(torchrl, batches, args.iterations))
+        loops.append(rate(looped, batches, args.iterations))
         theirs.append(rate(plain, batches, args.iterations))
         ratios.append(ours[-1] / theirs[-1])
+        loop_ratios.append(loops[-1] / ours[-1])
     result = {"torchrl_updates_per_s": statistics.median(ours),
+              "torchrl_loop_updates_per_s": statistics.median(loops),
               "plain_updates_per_s": statistics.median(theirs),
               "torchrl_over_plain": statistics.median(ratios),
+              "loop_over_vmap": statistics.median(loop_ratios),
               "batch": args.batch, "hidden": list(hidden), "threads": args.threads,
               "iterations": args.iterations, "repeats": args.repeats}
     if args.json:
@@ -171,9 +180,14 @@ def main() -> None:
         return
     print(f"batch {args.batch}, MLPs {hidden}, obs {args.observation_dim}, action "
           f"{args.action_dim}, {args.threads} thread(s), {args.repeats} x {args.iterations}")
-    print(f"  TD3BCResidualLoss  {result['torchrl_updates_per_s']:7.0f} updates/s (median)")
-    print(f"  plain PyTorch      {result['plain_updates_per_s']:7.0f} updates/s (median)")
-    print(f"  ratio              {result['torchrl_over_plain']:7.2f}")
+    print(f"  TD3BCResidualLoss, critics vmapped    "
+          f"{result['torchrl_updates_per_s']:7.0f} updates/s (median)")
+    print(f"  TD3BCResidualLoss, critics in a loop  "
+          f"{result['torchrl_loop_updates_per_s']:7.0f} updates/s (median)")
+    print(f"  plain PyTorch                         "
+          f"{result['plain_updates_per_s']:7.0f} updates/s (median)")
+    print(f"  vmapped / plain                       {result['torchrl_over_plain']:7.2f}")
+    print(f"  loop / vmapped                        {result['loop_over_vmap']:7.2f}")
 
 
 if __name__ == "__main__":

@@ -89,10 +89,13 @@ class ActorProcess:
         try:
             item = self._queue.get(timeout=timeout)
         except queue.Empty:
-            if not self._process.is_alive():
+            if self._process.is_alive():
+                return None
+            try:  # it may have exited right after its last put, still in the pipe
+                item = self._queue.get(timeout=5.0)
+            except queue.Empty:
                 raise RuntimeError(f"the actor process died (exit code "
                                    f"{self._process.exitcode}) without a message") from None
-            return None
         if isinstance(item, ActorFailed):
             self.close()
             raise RuntimeError(f"the actor process failed:\n{item.message}")

@@ -367,7 +367,8 @@ def build_parser() -> argparse.ArgumentParser:
         "train", help="train a recipe online (Res-HIL, its ablations) into a run folder",
         formatter_class=argparse.RawDescriptionHelpFormatter, epilog_factory=_train_epilog,
         description="Train RECIPE on a simulated task with the simulated operator in the "
-                    "loop. The run folder gets config.json, metrics.csv (one row per "
+                    "loop (operator=keyboard|spacemouse|gamepad puts you there instead, at "
+                    "7 Hz, with the learner in parallel). The run folder gets config.json, metrics.csv (one row per "
                     "evaluation point), success/intervention plots, policy.pt and "
                     "checkpoints; --resume continues a run that was stopped. The base "
                     "policy comes from base_checkpoint=CKPT, or is made on the fly "

@@ -129,6 +129,7 @@ class TD3BCResidualLoss(TD3Loss):
         policy_noise: float = 0.2,
         noise_clip: float = 0.5,
         num_qvalue_nets: int = 2,
+        deactivate_vmap: bool = False,
     ) -> None:
         for name, value in (("lambda_res", lambda_res), ("lambda_bc", lambda_bc)):
             if value < 0:
@@ -140,7 +141,7 @@ class TD3BCResidualLoss(TD3Loss):
         super().__init__(executed_actor, qvalue_network, action_spec=action_spec,
                          bounds=bounds, num_qvalue_nets=num_qvalue_nets,
                          policy_noise=policy_noise, noise_clip=noise_clip,
-                         loss_function="l2")
+                         loss_function="l2", deactivate_vmap=deactivate_vmap)
         self.lambda_res = lambda_res
         self.lambda_bc = lambda_bc
         self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)

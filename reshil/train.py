@@ -553,7 +553,7 @@ def _collect_and_learn_async(setup: Setup, config: TrainConfig, remaining: int,
             # Store everything that has arrived; wait only when there is nothing to do.
             idle = counters.update_debt < 1 and not (
                 counters.transitions >= counters.next_eval and finished is None)
-            item = actor.get(timeout=0.2 if idle else 0.0)
+            item = None if finished is not None else actor.get(timeout=0.2 if idle else 0.0)
             if isinstance(item, ActorFinished):
                 finished = item
             elif item is not None:
