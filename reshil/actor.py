@@ -122,8 +122,8 @@ def _actor_main(make_env, policy, staging, version, lock, out, frames_per_batch,
         torch.set_num_threads(threads)
         torch.manual_seed(seed)
         policy = copy.deepcopy(policy)  # private: never shares memory with the learner
-        with lock:
-            staging.to_module(policy)
+        with lock:  # a copy into the private weights, not a view of the shared ones
+            TensorDict.from_module(policy).data.update_(staging)
             seen = version.value
         env = make_env()
         collector = Collector(env, policy, frames_per_batch=frames_per_batch,
@@ -136,11 +136,10 @@ def _actor_main(make_env, policy, staging, version, lock, out, frames_per_batch,
             # Bytes, not shared-memory tensors: the learner may read a batch after this
             # process has reused or freed its memory (or exited).
             out.put(pickle.dumps(batch.clone()))
-            if version.value != seen:  # new weights: load them between two batches
+            if version.value != seen:  # new weights: copied in between two batches
                 with lock:
-                    weights = staging.clone()
+                    collector.update_policy_weights_(staging)
                     seen = version.value
-                collector.update_policy_weights_(weights)
         counter = find_transform(env, TransitionCounter)
         pacing = find_transform(env, RealTimePacing)
         intervention = find_transform(env, InterventionTransform)
