@@ -106,3 +106,21 @@ def test_a_two_run_grid_on_the_local_pool(tiny, tmp_path):  # noqa: F811
 def test_a_two_run_grid_on_ray_local(tiny, tmp_path):  # noqa: F811
     pytest.importorskip("ray", reason="ray is an optional extra: pip install 'reshil[ray]'")
     _two_act_runs(tiny, tmp_path, workers=2, ray_address="local")
+
+
+def test_async_learning_compares_matching_evaluation_points(tmp_path):
+    spec = importlib.util.spec_from_file_location("async_learning",
+                                                  ROOT / "benchmarks" / "async_learning.py")
+    async_learning = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(async_learning)
+    for kind, successes in (("sync", [0.0, 0.2, 0.6]), ("async", [0.0, 0.4, 0.9])):
+        for seed in (0, 1):
+            folder = RunFolder(tmp_path / kind / f"seed-{seed}")
+            folder.path.mkdir(parents=True)
+            folder.write_metrics([{"transitions": 840 * i, "updates": 3360 * i,
+                                   "success_rate": s + 0.1 * seed}
+                                  for i, s in enumerate(successes)])
+    table = async_learning.compare([0, 1], tmp_path / "async", tmp_path / "sync")
+    assert "| 1 | 840 | 3360 / 3360 | 30% | 50% |" in table
+    assert "| 840 (2) | 2 | 25% | 45% |" in table  # medians of 20/30 and 40/50
+    assert "| 1680 (4) | 2 | 65% | 95% |" in table
