@@ -533,8 +533,9 @@ def _collect_and_learn_async(setup: Setup, config: TrainConfig, remaining: int,
     """``learner_mode=async``: an actor process (``reshil.actor``) collects while this
     process stores what arrives and updates continuously, at most ``utd_ratio`` updates
     per stored transition (the same updates as sync mode, at the learner's own pace).
-    Weights go to the actor every ``weight_sync_every`` updates. Evaluations wait until the
-    learner has caught up with the data, so a row means what it means in sync mode.
+    Weights go to the actor every ``weight_sync_every`` updates. At an evaluation point
+    the learner stops storing until it has done the updates owed up to there, so a row
+    means what it means in sync mode (the same transitions and updates).
     Every transition the actor steps is stored: the check at the end raises if not.
     Returns the actor's report (RUN_DIR/actor.json): transitions produced and received,
     and its pacing statistics when it ran in real time."""
@@ -550,24 +551,26 @@ def _collect_and_learn_async(setup: Setup, config: TrainConfig, remaining: int,
     updates_since_sync = 0
     try:
         while True:
-            # Store everything that has arrived; wait only when there is nothing to do.
-            idle = counters.update_debt < 1 and not (
-                counters.transitions >= counters.next_eval and finished is None)
-            item = None if finished is not None else actor.get(timeout=0.2 if idle else 0.0)
-            if isinstance(item, ActorFinished):
-                finished = item
-            elif item is not None:
-                index = item["next", keys.TRANSITION_INDEX].reshape(-1)
-                first_index = int(index[0]) if first_index is None else first_index
-                expected = torch.arange(first_index + received,
-                                        first_index + received + index.numel())
-                if not torch.equal(index, expected):
-                    raise RuntimeError(f"transitions from the actor arrived out of order or "
-                                       f"with a gap: got {index.tolist()}, expected "
-                                       f"{expected.tolist()}")
-                received += index.numel()
-                store(item)
-                continue  # drain the queue before updating
+            # Store what has arrived, unless an evaluation is due: then the batches wait in
+            # the queue (the actor does not) until the learner has done the updates owed
+            # for the data up to that point, as sync mode has at its evaluations.
+            due = counters.transitions >= counters.next_eval
+            if finished is None and not due:
+                item = actor.get(timeout=0.2 if counters.update_debt < 1 else 0.0)
+                if isinstance(item, ActorFinished):
+                    finished = item
+                elif item is not None:
+                    index = item["next", keys.TRANSITION_INDEX].reshape(-1)
+                    first_index = int(index[0]) if first_index is None else first_index
+                    expected = torch.arange(first_index + received,
+                                            first_index + received + index.numel())
+                    if not torch.equal(index, expected):
+                        raise RuntimeError(f"transitions from the actor arrived out of order "
+                                           f"or with a gap: got {index.tolist()}, expected "
+                                           f"{expected.tolist()}")
+                    received += index.numel()
+                    store(item)
+                    continue  # drain the queue before updating
             # Update, and sync weights to the actor at the configured period.
             if counters.update_debt >= 1:
                 update()
@@ -576,11 +579,10 @@ def _collect_and_learn_async(setup: Setup, config: TrainConfig, remaining: int,
                     actor.publish(setup.policy)
                     updates_since_sync = 0
                 continue
-            # Caught up: evaluate, log and checkpoint at fixed intervals.
-            if counters.transitions >= counters.next_eval or (
-                    finished is not None and rows[-1]["transitions"] < counters.transitions):
+            # Caught up: evaluate, log and checkpoint at fixed intervals, and at the end.
+            if due or (finished is not None and rows[-1]["transitions"] < counters.transitions):
                 evaluate_log_checkpoint()
-            if finished is not None:
+            elif finished is not None:
                 break
     finally:
         actor.close()

@@ -31,7 +31,7 @@ def test_every_transition_the_actor_stepped_reaches_the_buffers(tiny, tmp_path):
     online = setup.buffers.online[:60]
     human = int(online[keys.INTERVENTION].sum())
     demo_rows = len(setup.buffers.demo)
-    assert rows[-1]["transitions"] == 60 and rows[-1]["episodes"] >= 0
+    assert [row["transitions"] for row in rows] == [0, 30, 60]  # sync mode's points
     assert demo_rows == _demo_rows_at_start(tiny) + human
     # utd 1 from the first batch after which online holds >= 16 rows: the same 50 updates
     # as the sync run of test_train
