@@ -152,13 +152,4 @@ def period_stats(periods: np.ndarray, late_steps: int, steps: int) -> dict:
             "max_s": float(periods.max())}
 
 
-def periods_from_transitions(started: torch.Tensor, is_first: torch.Tensor) -> np.ndarray:
-    """Step periods from the ``step_started_s`` of consecutive transitions of one env,
-    leaving out the gap across each reset (``is_first``: the first step of an episode)."""
-    started = started.reshape(-1).double().numpy()
-    first = is_first.reshape(-1).numpy().astype(bool)
-    gaps = np.diff(started)
-    return gaps[~first[1:]]
-
-
-__all__ = ["RealTimePacing", "Ticker", "period_stats", "periods_from_transitions"]
+__all__ = ["RealTimePacing", "Ticker", "period_stats"]
