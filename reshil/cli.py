@@ -236,6 +236,13 @@ class _Parser(argparse.ArgumentParser):
         return super().format_help()
 
 
+def _add_person_arguments(parser: argparse.ArgumentParser) -> None:
+    """--task, --device and --seed of the commands where a person drives a task."""
+    parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
+    parser.add_argument("--device", required=True, choices=["keyboard", "spacemouse", "gamepad"])
+    parser.add_argument("--seed", type=int, default=0, help="seeds the initial configurations")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="reshil",
@@ -307,13 +314,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "person made them). Keys: arrows move in x/y, Page Up/Down in z, "
                     "Insert/Delete, Home/End and [ / ] rotate; Enter toggles holding "
                     "control. Needs a display.")
-    record_parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
-    record_parser.add_argument("--device", required=True,
-                               choices=["keyboard", "spacemouse", "gamepad"])
+    _add_person_arguments(record_parser)
     record_parser.add_argument("--n", type=int, default=20,
                                help="successful demonstrations to record (default: 20)")
-    record_parser.add_argument("--seed", type=int, default=0,
-                               help="seeds the initial configurations")
     record_parser.add_argument("--out", required=True, help="dataset directory to write")
     record_parser.add_argument("--overwrite", action="store_true",
                                help="replace --out if it exists")
@@ -332,13 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "in z, Insert/Delete, Home/End and [ / ] rotate; Enter toggles holding "
                     "control. SpaceMouse: needs hidapi (pip install -e \".[devices]\"). "
                     "Needs a display (a desktop, or xvfb-run).")
-    teleop_parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
-    teleop_parser.add_argument("--device", required=True,
-                               choices=["keyboard", "spacemouse", "gamepad"])
+    _add_person_arguments(teleop_parser)
     teleop_parser.add_argument("--episodes", type=int, default=5,
                                help="episodes to drive (default: 5)")
-    teleop_parser.add_argument("--seed", type=int, default=0,
-                               help="seeds the initial configurations")
     teleop_parser.set_defaults(func=_cmd_teleop)
 
     pretrain_parser = commands.add_parser(
