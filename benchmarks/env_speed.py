@@ -1,17 +1,22 @@
-"""Control steps per second of a task: the raw composer env and the TorchRL env with its
-transforms, measured in one run, in free motion (the peg never touches anything).
+"""Control steps per second of every task, with state and with pixel observations: the raw
+composer env and the TorchRL env with its transforms, measured in one run, in free motion
+(the held object never touches anything).
 
-    python benchmarks/env_speed.py                      # peg_in_hole_easy, 5 repeats
-    python benchmarks/env_speed.py --task peg_in_hole_hard --steps 3000 --json
+    python benchmarks/env_speed.py                             # every task, state + pixels
+    python benchmarks/env_speed.py --tasks peg_in_hole_easy --obs pixels --one-core
+    python benchmarks/env_speed.py --tasks peg_in_hole_hard --steps 3000 --json
 
-It also times dm_control's ``physics.step()`` called once per physics step against one call
-for a whole control step: the cost that ``reshil_envs.Environment`` removes.
+``--one-core`` pins the process to one CPU and the software renderer (llvmpipe) to one
+thread. For state observations it also times dm_control's ``physics.step()`` called once
+per physics step against one call for a whole control step: the cost that
+``reshil_envs.Environment`` removes.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 
@@ -31,8 +36,9 @@ def free_motion_actions(steps: int) -> np.ndarray:
     return scale * np.sin(2 * np.pi * t / periods + phases)
 
 
-def time_raw(task: str, actions: np.ndarray, episode_steps: int) -> tuple[float, int]:
-    env = load(task, seed=0)
+def time_raw(task: str, obs: str, image_size: int, actions: np.ndarray,
+             episode_steps: int) -> tuple[float, int]:
+    env = load(task, seed=0, obs=obs, image_size=image_size)
     env.reset()
     contacts = 0
     start = time.perf_counter()
@@ -46,8 +52,9 @@ def time_raw(task: str, actions: np.ndarray, episode_steps: int) -> tuple[float,
     return len(actions) / elapsed, contacts
 
 
-def time_torchrl(task: str, actions: np.ndarray, episode_steps: int) -> float:
-    env = make_env(task, seed=0)
+def time_torchrl(task: str, obs: str, image_size: int, actions: np.ndarray,
+                 episode_steps: int) -> float:
+    env = make_env(task, seed=0, obs=obs, image_size=image_size)
     actions = torch.as_tensor(actions, dtype=torch.float32)
     td = env.reset()
     start = time.perf_counter()
@@ -80,30 +87,20 @@ def time_physics_calls(task: str, control_steps: int = 200) -> tuple[float, floa
     return per_call, batched
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="peg_in_hole_easy", choices=task_names())
-    parser.add_argument("--steps", type=int, default=2000, help="control steps per repeat")
-    parser.add_argument("--repeats", type=int, default=5, help="medians are over repeats")
-    parser.add_argument("--episode-steps", type=int, default=100,
-                        help="reset every this many steps (resets are part of the cost)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-
+def measure(task: str, obs: str, args: argparse.Namespace) -> dict:
     actions = free_motion_actions(args.steps)
     raw, wrapped, ratios = [], [], []
     contacts = 0
     for _ in range(args.repeats):  # interleaved, so both see the same machine load
-        rate, touched = time_raw(args.task, actions, args.episode_steps)
+        rate, touched = time_raw(task, obs, args.image_size, actions, args.episode_steps)
         raw.append(rate)
         contacts += touched
-        wrapped.append(time_torchrl(args.task, actions, args.episode_steps))
+        wrapped.append(time_torchrl(task, obs, args.image_size, actions, args.episode_steps))
         ratios.append(wrapped[-1] / raw[-1])
-    per_call, batched = time_physics_calls(args.task)
     result = {
-        "task": args.task,
+        "task": task,
+        "obs": obs,
+        "image_size": args.image_size if obs == "pixels" else None,
         "steps": args.steps,
         "repeats": args.repeats,
         "raw_steps_per_s": statistics.median(raw),
@@ -112,21 +109,70 @@ def main() -> None:
         "torchrl_overhead_ms_per_step": 1e3 * (1 / statistics.median(wrapped)
                                               - 1 / statistics.median(raw)),
         "steps_in_contact": contacts,
-        "physics_us_per_control_step_one_call_per_physics_step": per_call,
-        "physics_us_per_control_step_one_call": batched,
-        "torch_threads": torch.get_num_threads(),
     }
-    if args.json:
-        print(json.dumps(result))
-        return
-    print(f"task {args.task}, {args.steps} control steps x {args.repeats} repeats, "
-          f"1 torch thread, free motion ({contacts} steps with contact)")
+    if obs == "state":
+        per_call, batched = time_physics_calls(task)
+        result["physics_us_per_control_step_one_call_per_physics_step"] = per_call
+        result["physics_us_per_control_step_one_call"] = batched
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=task_names(), choices=task_names(),
+                        help="tasks to time (default: all)")
+    parser.add_argument("--obs", nargs="+", default=["state", "pixels"],
+                        choices=["state", "pixels"], help="observation modes (default: both)")
+    parser.add_argument("--image-size", type=int, default=84,
+                        help="pixel observations: image height and width (default: 84)")
+    parser.add_argument("--steps", type=int, default=2000, help="control steps per repeat")
+    parser.add_argument("--repeats", type=int, default=5, help="medians are over repeats")
+    parser.add_argument("--episode-steps", type=int, default=100,
+                        help="reset every this many steps (resets are part of the cost)")
+    parser.add_argument("--one-core", action="store_true",
+                        help="pin to one CPU; the software renderer on one thread")
+    parser.add_argument("--json", action="store_true", help="print one JSON object per line")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    if args.one_core:
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+        os.environ["LP_NUM_THREADS"] = "1"  # read when the first GL context is made
+
+    results = []
+    for task in args.tasks:
+        for obs in args.obs:
+            result = {**measure(task, obs, args), "one_core": args.one_core,
+                      "torch_threads": torch.get_num_threads()}
+            results.append(result)
+            if args.json:
+                print(json.dumps(result), flush=True)
+            else:
+                _print(result)
+    if not args.json:
+        print("\n| task | obs | raw env steps/s | TorchRL env steps/s |\n|---|---|---|---|")
+        for r in results:
+            obs = r["obs"] + (f" {r['image_size']}x{r['image_size']}" if r["image_size"] else "")
+            print(f"| {r['task']} | {obs} | {r['raw_steps_per_s']:.0f} | "
+                  f"{r['torchrl_steps_per_s']:.0f} |")
+
+
+def _print(result: dict) -> None:
+    obs = result["obs"] + (f" {result['image_size']}x{result['image_size']}"
+                           if result["image_size"] else "")
+    print(f"task {result['task']}, {obs}, {result['steps']} control steps x "
+          f"{result['repeats']} repeats, 1 torch thread"
+          f"{', one core' if result['one_core'] else ''}, free motion "
+          f"({result['steps_in_contact']} steps with contact)")
     print(f"  raw composer env         {result['raw_steps_per_s']:8.0f} steps/s (median)")
     print(f"  TorchRL env + transforms {result['torchrl_steps_per_s']:8.0f} steps/s (median)")
     print(f"  ratio TorchRL / raw      {result['torchrl_over_raw']:8.2f} "
           f"(+{result['torchrl_overhead_ms_per_step']:.2f} ms per step)")
-    print(f"  physics per control step: {per_call:.0f} us as {reshil_envs.base.PHYSICS_SUBSTEPS} "
-          f"physics.step() calls, {batched:.0f} us as one call")
+    if "physics_us_per_control_step_one_call" in result:
+        print(f"  physics per control step: "
+              f"{result['physics_us_per_control_step_one_call_per_physics_step']:.0f} us as "
+              f"{reshil_envs.base.PHYSICS_SUBSTEPS} physics.step() calls, "
+              f"{result['physics_us_per_control_step_one_call']:.0f} us as one call")
 
 
 if __name__ == "__main__":

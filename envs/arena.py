@@ -5,9 +5,18 @@ from __future__ import annotations
 from dm_control import composer, mjcf
 
 
+# Rendering cost on a CPU (llvmpipe), one 84x84 wrist image of the peg scene
+# (benchmarks/env_speed.py measures it): ~55 ms with default visuals; 5.4 ms without shadows
+# and multisampling (NOTES.md); 2.3 ms with the primitives tessellated coarsely; 1.5 ms with
+# the table drawn as 4x4 grid cells instead of 40x40. ``reshil render`` raises the
+# tessellation back for pictures meant for people (``PICTURE_QUALITY``).
+FAST_QUALITY = dict(numslices=8, numstacks=4, numquads=1)
+PICTURE_QUALITY = dict(numslices=28, numstacks=16, numquads=4)  # MuJoCo's defaults
+
+
 class Workcell(composer.Arena):
-    """Flat table, two lights and an overview camera. Rendering quality is turned down
-    (no shadows, no multisampling): an 84x84 image then costs ~1 ms, not ~55 ms (NOTES.md)."""
+    """Flat table, two lights and an overview camera, with rendering turned down for speed
+    (no shadows, no multisampling, coarse tessellation; see ``FAST_QUALITY``)."""
 
     def _build(self, name: str = "workcell") -> None:
         super()._build(name=name)
@@ -16,13 +25,16 @@ class Workcell(composer.Arena):
         model.option.integrator = "implicitfast"
         model.visual.quality.shadowsize = 0
         model.visual.quality.offsamples = 0
+        for name, value in FAST_QUALITY.items():
+            setattr(model.visual.quality, name, value)
         model.visual.__getattr__("global").offwidth = 640
         model.visual.__getattr__("global").offheight = 480
         model.asset.add("texture", name="grid", type="2d", builtin="checker",
                         rgb1=(0.55, 0.5, 0.45), rgb2=(0.5, 0.45, 0.4), width=256, height=256)
         model.asset.add("material", name="table", texture="grid", texrepeat=(8, 8))
         self._table = model.worldbody.add(
-            "geom", name="table", type="plane", size=(1.0, 1.0, 0.05), material="table",
+            # a plane's third size is only its rendering grid: 0.5 m cells, not 5 cm
+            "geom", name="table", type="plane", size=(1.0, 1.0, 0.5), material="table",
             contype=1, conaffinity=1, friction=(0.6, 0.005, 0.0001))
         model.worldbody.add("light", name="key", pos=(0.0, -0.6, 1.5), dir=(0.2, 0.4, -1),
                             castshadow=False)

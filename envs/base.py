@@ -8,7 +8,7 @@ import enum
 
 import mujoco
 import numpy as np
-from dm_control import composer
+from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 from dm_env import specs
 
@@ -24,6 +24,9 @@ COMPOSER_SUBSTEPS = 2  # composer's loop runs twice per control step, 14 physics
 SUCCESS_REWARD = 10.0  # the paper's sparse reward values
 FAILURE_REWARD = -2.0
 ACTION_DIM = 6
+OBSERVATION_MODES = ("state", "pixels")
+PROPRIOCEPTION = ("tcp_pose", "wrench")  # with the arm's joint_pos/joint_vel, in both modes
+DEFAULT_IMAGE_SIZE = (84, 84)  # height, width
 
 
 class FailureReason(enum.IntEnum):
@@ -92,6 +95,8 @@ class InsertionTask(composer.Task, abc.ABC):
         self.controller_settings = controller
         self._controller: CartesianController | None = None
         self._observables: dict | None = None
+        self.observation_mode = "state"
+        self.image_size = DEFAULT_IMAGE_SIZE
         self._next_initial_config = None
         self.initial_config = None
         control_timestep = 1.0 / CONTROL_HZ
@@ -132,6 +137,32 @@ class InsertionTask(composer.Task, abc.ABC):
             maximum=np.ones(ACTION_DIM),
             name="dx,dy,dz,drx,dry,drz (world frame, normalised to the per-step maximum)")
 
+    def configure_observations(self, mode: str = "state",
+                               image_size: int | tuple[int, int] = DEFAULT_IMAGE_SIZE) -> None:
+        """``"state"``: proprioception and the task's perception features (each task's
+        docstring lists them). ``"pixels"``: proprioception and one uint8 ``[H, W, 3]``
+        image per camera of ``camera_names``, rendered offscreen. Call before an
+        ``Environment`` is built on the task."""
+        if mode not in OBSERVATION_MODES:
+            raise ValueError(f"obs must be one of {', '.join(OBSERVATION_MODES)}, got {mode!r}")
+        if self._observables is not None:
+            raise RuntimeError("configure_observations must come before the environment is built")
+        size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
+        if len(size) != 2 or not all(isinstance(v, int) and 8 <= v <= 1024 for v in size):
+            raise ValueError(f"image_size must be an int or (height, width), each in "
+                             f"[8, 1024], got {image_size!r}")
+        self.observation_mode = mode
+        self.image_size = size
+
+    @property
+    def cameras(self) -> dict[str, mjcf.Element]:
+        """The cameras a pixel observation holds, by observation key: the two wrist
+        cameras, and whatever the task adds (``_task_cameras``)."""
+        return {**self._arm.wrist_cameras, **self._task_cameras()}
+
+    def _task_cameras(self) -> dict[str, mjcf.Element]:
+        return {}
+
     @property
     def task_observables(self) -> dict:
         if self._observables is None:
@@ -143,7 +174,15 @@ class InsertionTask(composer.Task, abc.ABC):
             "tcp_pose": observable.Generic(self._observe_tcp_pose),
             "wrench": observable.Generic(lambda physics: self.wrench.copy()),
         }
-        observables.update(self._task_observables())
+        if self.observation_mode == "pixels":
+            height, width = self.image_size
+            # Rendered once per control step (composer's loop runs COMPOSER_SUBSTEPS passes).
+            observables.update({
+                name: observable.Generic(CameraImage(camera, height, width),
+                                         update_interval=COMPOSER_SUBSTEPS)
+                for name, camera in self.cameras.items()})
+        else:
+            observables.update(self._task_observables())
         for obs in observables.values():
             obs.enabled = True
         return observables
@@ -296,6 +335,37 @@ class InsertionTask(composer.Task, abc.ABC):
     @abc.abstractmethod
     def _task_observables(self) -> dict:
         ...
+
+    @abc.abstractmethod
+    def tool_point(self, physics) -> np.ndarray:
+        """The point of the grasped object that the task brings to its goal (world, m)."""
+
+    @abc.abstractmethod
+    def goal_pose(self, physics) -> tuple[np.ndarray, np.ndarray]:
+        """Where ``tool_point`` goes: position and frame (+z the insertion direction)."""
+
+
+class CameraImage:
+    """Renders one camera as a uint8 ``[H, W, 3]`` image, keeping its renderer.
+
+    dm_control's ``MJCFCamera`` observable goes through ``physics.render``, which builds a
+    new ``Camera`` (and its scene) for every image: 17 ms per 84x84 image here, against 1.5
+    ms when the camera is kept (``benchmarks/env_speed.py``).
+    """
+
+    def __init__(self, camera: mjcf.Element, height: int, width: int) -> None:
+        self._element = camera
+        self._size = (height, width)
+        self._physics = None
+        self._camera = None
+
+    def __call__(self, physics) -> np.ndarray:
+        if self._physics is not physics:
+            from dm_control.mujoco.engine import Camera  # needs MUJOCO_GL, set by the package
+            self._camera = Camera(physics, *self._size,
+                                  camera_id=int(physics.bind(self._element).element_id))
+            self._physics = physics
+        return self._camera.render().copy()
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -102,16 +102,15 @@ class Demonstrator:
     def _steadiness(self) -> float:
         """1 far from the hole, ``fine_motion_noise`` at it."""
         s, task, physics = self.settings, self._env.task, self._env.physics
-        distance = float(np.linalg.norm(task.peg_pose(physics)[0] - task.entrance_pose(physics)[0]))
+        distance = float(np.linalg.norm(task.tool_point(physics) - task.goal_pose(physics)[0]))
         return float(np.clip(distance / s.fine_motion_m, s.fine_motion_noise, 1.0))
 
     def _via_point_action(self) -> np.ndarray | None:
         """Heads for a point beside and above the hole first; None once it is reached."""
         task, physics = self._env.task, self._env.physics
-        entrance, entrance_rot = task.entrance_pose(physics)
-        tip = task.peg_pose(physics)[0]
-        via = entrance + entrance_rot @ self._detour + np.array([0.0, 0.0, 0.05])
-        error = via - tip
+        goal, goal_rot = task.goal_pose(physics)
+        via = goal + goal_rot @ self._detour + np.array([0.0, 0.0, 0.05])
+        error = via - task.tool_point(physics)
         if np.linalg.norm(error) < 0.01:
             self._via_pending = False
             return None

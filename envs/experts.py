@@ -10,6 +10,7 @@ import numpy as np
 from . import geometry
 from .peg_in_hole import PegInHole
 from .props import CHAMFER_M
+from .vent import LID_HALF_LENGTH_M, OPENING_HALF_M, VentInsertion
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,6 +94,89 @@ class PegInHoleExpert:
         return np.concatenate([_limit(translation, speed), _limit(rotation, 1.0)])
 
 
+@dataclasses.dataclass(frozen=True)
+class VentExpertSettings:
+    """Gains and poses of the vent expert (units in the names; vent frame: x toward edge
+    A's side, z into the vent)."""
+
+    gain: float = 0.8
+    approach_tilt_rad: float = np.deg2rad(15.0)  # edge A down, B up, for the first contact
+    wall_gap_m: float = 0.0025  # edge A's bottom aimed this far inside the opening's A side
+    hover_m: float = 0.012  # edge A this high above the top face while aligning
+    clearance_hover_m: float = 0.03  # and this high while still far off
+    a_depth_m: float = 0.007  # edge A's depth to reach, then to hold while B comes down
+    lateral_tol_m: float = 0.0015  # aligned enough to lower edge A in
+    angle_tol_rad: float = np.deg2rad(2.0)
+    pivot_step_rad: float = 0.05  # per step, while turning the lid flat about edge A
+    insert_speed: float = 0.4
+
+    def __post_init__(self) -> None:
+        if not 0 < self.gain <= 1:
+            raise ValueError(f"gain must be in (0, 1], got {self.gain}")
+
+
+class VentExpert:
+    """Tilts the lid edge A down, lowers edge A into the opening at its A side, then turns
+    the lid flat about edge A so that B follows. From a bad state (A resting on the rim, B
+    about to enter first) it lifts the lid back to the hover height and starts again. It
+    reads the true in-hand pose of the lid (privileged)."""
+
+    def __init__(self, env, settings: VentExpertSettings = VentExpertSettings()) -> None:
+        if not isinstance(env.task, VentInsertion):
+            raise TypeError(f"VentExpert needs a VentInsertion task, got {type(env.task)}")
+        self._env = env
+        self.settings = settings
+        self.aim_offset_m = np.zeros(3)  # as for the peg expert: where it believes the vent is
+
+    def reset(self) -> None:
+        self.aim_offset_m = np.zeros(3)
+
+    def __call__(self, observation=None) -> np.ndarray:
+        task, physics, s = self._env.task, self._env.physics, self.settings
+        opening, vent_rot = task.opening_pose(physics)
+        opening = opening + vent_rot @ self.aim_offset_m
+        tcp_pos, tcp_rot = task.tcp_pose(physics)
+        centre, lid_rot = task.lid_pose(physics)
+        grasp_rot = tcp_rot.T @ lid_rot  # the lid in the TCP frame, as it is now (privileged)
+        grasp_pos = tcp_rot.T @ (centre - tcp_pos)
+        lid_v = vent_rot.T @ lid_rot  # the lid's frame in the vent frame
+        a_mid = vent_rot.T @ (centre - opening) + lid_v @ np.array([LID_HALF_LENGTH_M, 0, 0])
+        speed = 1.0
+        if task.edge_in(physics, "a"):
+            # Turn flat about edge A: a bounded step of the rotation, edge A held in place.
+            turn = geometry.matrix_to_rotvec(lid_v.T)  # lid frame -> flat, in the lid frame
+            angle = float(np.linalg.norm(turn))
+            step = turn if angle <= s.pivot_step_rad else turn * (s.pivot_step_rad / angle)
+            target_rot = lid_v @ geometry.rotvec_to_matrix(step)
+            a_target = np.array([LID_HALF_LENGTH_M, 0.0, s.a_depth_m])
+            gain, speed = 1.0, s.insert_speed
+        else:
+            target_rot = geometry.axis_rotation(1, -s.approach_tilt_rad)
+            a_x = OPENING_HALF_M[0] - s.wall_gap_m
+            tilt_error = float(np.linalg.norm(geometry.matrix_to_rotvec(target_rot @ lid_v.T)))
+            lateral = float(np.hypot(a_mid[0] - a_x, a_mid[1]))
+            aligned = lateral < s.lateral_tol_m and tilt_error < s.angle_tol_rad
+            if a_mid[2] > -0.001 and not (aligned or lateral < 2 * s.lateral_tol_m):
+                depth = -s.hover_m  # resting on the rim, or off: back out
+            elif aligned or (a_mid[2] > -s.hover_m - 0.002 and lateral < 2 * s.lateral_tol_m
+                             and tilt_error < 2 * s.angle_tol_rad):
+                depth, speed = s.a_depth_m, s.insert_speed
+            else:
+                far = lateral > 0.004 or tilt_error > 4 * s.angle_tol_rad
+                depth = -max(s.clearance_hover_m, -a_mid[2]) if far else -s.hover_m
+            a_target = np.array([a_x, 0.0, depth])
+            gain = s.gain
+        target_centre = a_target - target_rot @ np.array([LID_HALF_LENGTH_M, 0.0, 0.0])
+        target_lid_rot = vent_rot @ target_rot
+        target_tcp_rot = target_lid_rot @ grasp_rot.T
+        target_tcp = opening + vent_rot @ target_centre - target_tcp_rot @ grasp_pos
+        limits = task.controller.settings
+        translation = gain * (target_tcp - tcp_pos) / limits.max_translation_m
+        rotation = gain * geometry.matrix_to_rotvec(target_tcp_rot @ tcp_rot.T) \
+            / limits.max_rotation_rad
+        return np.concatenate([_limit(translation, speed), _limit(rotation, 1.0)])
+
+
 def _limit(vector: np.ndarray, bound: float) -> np.ndarray:
     """Scales ``vector`` down (keeping its direction) so no component exceeds ``bound``."""
     peak = float(np.max(np.abs(vector)))
@@ -103,4 +187,6 @@ def make_expert(env):
     """The scripted expert for the task of ``env``."""
     if isinstance(env.task, PegInHole):
         return PegInHoleExpert(env)
+    if isinstance(env.task, VentInsertion):
+        return VentExpert(env)
     raise TypeError(f"no scripted expert for task {type(env.task).__name__}")

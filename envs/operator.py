@@ -29,6 +29,7 @@ import numpy as np
 from . import geometry
 from .experts import make_expert
 from .peg_in_hole import PegInHole
+from .vent import LID_HALF_LENGTH_M, OPENING_HALF_M, PANEL_THICKNESS_M, VentInsertion
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +54,10 @@ class OperatorSettings:
     reaction_delay_steps: tuple[int, int] = (1, 3)  # inclusive; 0.14-0.43 s at 7 Hz
     action_noise: float = 0.05  # std of the noise on the normalised expert action (0.5 mm)
     gain_range: tuple[float, float] = (0.7, 1.0)  # per intervention, scales the expert action
+    # Vent: edge B this close above the top face, over the opening, while A is not in, is
+    # about to go in first; edge A this close to the panel's underside is being pushed through.
+    order_margin_m: float = 0.003
+    through_margin_m: float = 0.003
 
     def __post_init__(self) -> None:
         low, high = self.reaction_delay_steps
@@ -109,9 +114,51 @@ class PegMonitor:
         return Assessment(progress=progress, dangers=tuple(dangers), committed=depth > 0.0)
 
 
+class VentMonitor:
+    """Progress and danger for the vent, from privileged state. Progress: before edge A is
+    in, the distance of A to where it goes in plus what the turn down still has to cover;
+    once A is in, how far B still has to go down."""
+
+    ANGLE_TO_M = 0.05  # m per rad, as for the peg
+    APPROACH_TILT_RAD = np.deg2rad(15.0)  # the expert's approach tilt, edge A down
+
+    def __init__(self, env, settings: OperatorSettings) -> None:
+        self._env = env
+        self._settings = settings
+        self._entry = np.array([OPENING_HALF_M[0] - 0.0025, 0.0, 0.007])  # A goes in there
+        self._turn_m = 2 * LID_HALF_LENGTH_M * np.sin(self.APPROACH_TILT_RAD)
+
+    def assess(self, proposed_action: np.ndarray) -> Assessment:
+        task, physics, s = self._env.task, self._env.physics, self._settings
+        a, b = (task.corners_in_vent_frame(physics, e) for e in "ab")
+        a_in = task.edge_in(physics, "a")
+        centre, lid_v = task.lid_in_vent_frame(physics)
+        force = float(np.linalg.norm(task.wrench[:3]))
+        over_opening = np.all(np.abs(b[:, :2]) < np.array(OPENING_HALF_M) + 0.002)
+        dangers = []
+        if force > s.force_warning_n:
+            dangers.append("force")
+        if not a_in and over_opening and b[:, 2].max() > -s.order_margin_m:
+            dangers.append("order")
+        if a[:, 2].max() > PANEL_THICKNESS_M - s.through_margin_m:
+            dangers.append("through")
+        if np.hypot(*centre[:2]) > s.region_radius_m or -centre[2] > s.region_height_m:
+            dangers.append("region")
+        if a_in:
+            progress = max(task.settings.edge_in_depth_m - float(b[:, 2].min()), 0.0)
+        else:
+            tilted = geometry.axis_rotation(1, -self.APPROACH_TILT_RAD)
+            tilt_error = float(np.linalg.norm(geometry.matrix_to_rotvec(tilted @ lid_v.T)))
+            progress = (self._turn_m + float(np.linalg.norm(a.mean(axis=0) - self._entry))
+                        + self.ANGLE_TO_M * tilt_error)
+        return Assessment(progress=progress, dangers=tuple(dangers), committed=a_in)
+
+
 def make_monitor(env, settings: OperatorSettings):
     if isinstance(env.task, PegInHole):
         return PegMonitor(env, settings)
+    if isinstance(env.task, VentInsertion):
+        return VentMonitor(env, settings)
     raise TypeError(f"no operator monitor for task {type(env.task).__name__}")
 
 

@@ -148,6 +148,13 @@ class PegInHole(InsertionTask):
         data, i = physics.data.ptr, self._tip_site_id
         return data.site_xpos[i].copy(), data.site_xmat[i].reshape(3, 3).copy()
 
+    def tool_point(self, physics) -> np.ndarray:
+        """The point the expert brings to the goal: the peg's tip."""
+        return self.peg_pose(physics)[0]
+
+    def goal_pose(self, physics) -> tuple[np.ndarray, np.ndarray]:
+        return self.entrance_pose(physics)
+
     def peg_in_entrance_frame(self, physics) -> tuple[np.ndarray, np.ndarray]:
         """Peg tip position (x, y lateral; z depth into the hole) and the peg's rotation,
         both in the entrance frame. Depth is negative above the block."""

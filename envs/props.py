@@ -53,26 +53,38 @@ class Peg(composer.Entity):
 
 
 def _hole_walls() -> list[dict]:
-    """Box geoms of a block with a square blind hole and a 45 deg chamfer on its rim.
-
-    Each side is a lower wall (flush with the hole), an upper wall set back by the chamfer,
-    and a box rotated 45 deg whose face is the chamfer. Coordinates: block frame, origin at
-    the hole's centre on the top surface, z up.
-    """
+    """The peg block: a square blind hole with a chamfered rim, in a 10 cm block."""
     h = PEG_HALF_WIDTH_M + HOLE_CLEARANCE_M
-    c = CHAMFER_M
-    outer = BLOCK_HALF_WIDTH_M
-    top, depth = 0.0, HOLE_DEPTH_M
-    bottom = -BLOCK_HEIGHT_M
-    geoms = [dict(name="floor", size=(outer, outer, (BLOCK_HEIGHT_M - depth) / 2),
-                  pos=(0, 0, (bottom - depth) / 2))]
+    return opening_walls((h, h), depth=HOLE_DEPTH_M, chamfer=CHAMFER_M,
+                         outer=(BLOCK_HALF_WIDTH_M, BLOCK_HALF_WIDTH_M),
+                         floor_bottom=-BLOCK_HEIGHT_M)
+
+
+def opening_walls(half: tuple[float, float], *, depth: float, chamfer: float,
+                  outer: tuple[float, float], floor_bottom: float | None = None) -> list[dict]:
+    """Box geoms of a plate with a rectangular opening and a 45 deg chamfer on its rim.
+
+    Each side is a lower wall (flush with the opening), an upper wall set back by the
+    chamfer, and a box rotated 45 deg whose face is the chamfer. With ``floor_bottom`` the
+    opening is blind (a floor from ``-depth`` down to it); without, it goes through.
+    Coordinates: plate frame, origin at the opening's centre on the top surface, z up;
+    ``half`` and ``outer`` are the opening's and the plate's half sizes along x and y.
+    """
+    c = chamfer
+    top = 0.0
+    geoms = []
+    if floor_bottom is not None:
+        geoms.append(dict(name="floor", size=(outer[0], outer[1], (-floor_bottom - depth) / 2),
+                          pos=(0, 0, (floor_bottom - depth) / 2)))
     side = np.sqrt(2) * c / 2  # half side of the chamfer box: its face spans the chamfer
     for k, (axis, sign) in enumerate([(0, 1), (0, -1), (1, 1), (1, -1)]):
+        h, other = half[axis], half[1 - axis]
+
         def place(inner: float, z_low: float, z_high: float, name: str) -> dict:
-            half_thickness = (outer - inner) / 2
+            half_thickness = (outer[axis] - inner) / 2
             centre = sign * (inner + half_thickness)
-            # x-walls span the whole block; y-walls fit between them
-            span = outer if axis == 0 else h
+            # x-walls span the whole plate; y-walls fit between them
+            span = outer[1] if axis == 0 else half[0]
             size = [0.0, 0.0, (z_high - z_low) / 2]
             size[axis], size[1 - axis] = half_thickness, span
             pos = [0.0, 0.0, (z_high + z_low) / 2]
@@ -83,7 +95,7 @@ def _hole_walls() -> list[dict]:
         upper = place(h + c, top - c, top, "rim")
         if axis == 1:  # the y rims must meet the x rims, which sit further out
             size = list(upper["size"])
-            size[0] = h + c
+            size[0] = half[0] + c
             upper["size"] = tuple(size)
         geoms.append(upper)
         # Chamfer face: the line from (h, -c) to (h + c, 0) in the (outward, z) plane.
@@ -93,7 +105,7 @@ def _hole_walls() -> list[dict]:
         pos = [0.0, 0.0, centre_2d[1]]
         pos[axis] = sign * centre_2d[0]
         size = [side, side, side]
-        size[1 - axis] = h + c
+        size[1 - axis] = other + c
         rot_axis = [0.0, 0.0, 0.0]
         rot_axis[1 - axis] = 1.0
         angle = np.pi / 4 * (sign if axis == 0 else -sign)

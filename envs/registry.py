@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from typing import Callable
 
-from .base import Environment, InsertionTask
+from .base import DEFAULT_IMAGE_SIZE, Environment, InsertionTask
 from .peg_in_hole import peg_in_hole_easy, peg_in_hole_hard
+from .vent import vent_insertion
 
 _TASKS: dict[str, Callable[..., InsertionTask]] = {
     "peg_in_hole_easy": peg_in_hole_easy,
     "peg_in_hole_hard": peg_in_hole_hard,
+    "vent_insertion": vent_insertion,
 }
 
 
@@ -18,19 +20,26 @@ def task_names() -> list[str]:
     return sorted(_TASKS)
 
 
-def make_task(name: str, **overrides) -> InsertionTask:
-    """Builds the task ``name``; ``overrides`` replace fields of its settings."""
+def make_task(name: str, *, obs: str = "state",
+              image_size: int | tuple[int, int] = DEFAULT_IMAGE_SIZE, **overrides) -> InsertionTask:
+    """Builds the task ``name`` with ``obs`` observations (``"state"`` or ``"pixels"``,
+    see ``InsertionTask.configure_observations``); ``overrides`` replace fields of its
+    settings."""
     if name not in _TASKS:
         raise ValueError(f"unknown task {name!r}; registered tasks: {', '.join(task_names())}")
-    return _TASKS[name](**overrides)
+    task = _TASKS[name](**overrides)
+    task.configure_observations(obs, image_size)
+    return task
 
 
-def load(name: str, *, seed: int | None = None, **overrides) -> Environment:
+def load(name: str, *, seed: int | None = None, obs: str = "state",
+         image_size: int | tuple[int, int] = DEFAULT_IMAGE_SIZE, **overrides) -> Environment:
     """A ready environment for task ``name``, seeded with ``seed``.
 
     The same seed gives bitwise-identical episodes.
     """
-    return Environment(make_task(name, **overrides), random_state=seed,
+    task = make_task(name, obs=obs, image_size=image_size, **overrides)
+    return Environment(task, random_state=seed,
                        recompile_mjcf_every_episode=False,
                        strip_singleton_obs_buffer_dim=True, legacy_step=True,
                        raise_exception_on_physics_error=True)

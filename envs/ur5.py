@@ -153,8 +153,14 @@ class UR5(composer.Entity):
                                      size=(0.005,), rgba=(0, 1, 0, 1))
         self._grasp_site = gripper.add("site", name="grasp", pos=(0, 0, TOOL_LENGTH_M),
                                        size=(0.002,))
-        gripper.add("camera", name="wrist_cam", pos=(0.0, -0.07, 0.06),
-                    xyaxes=(1, 0, 0, 0, -0.5, 0.87), fovy=70)
+        # Two wrist cameras, beside the palm on either side of the finger line, looking at a
+        # point 6 cm beyond the fingertips (the grasped object and what it goes into).
+        self._wrist_cameras = {
+            "wrist_left": gripper.add("camera", name="wrist_left", pos=(-0.06, 0.0, 0.07),
+                                      xyaxes=(0, 1, 0, 0.919, 0, -0.394), fovy=70),
+            "wrist_right": gripper.add("camera", name="wrist_right", pos=(0.06, 0.0, 0.07),
+                                       xyaxes=(0, -1, 0, -0.919, 0, -0.394), fovy=70),
+        }
 
         self._actuators = []
         if actuation == "cartesian":
@@ -196,6 +202,11 @@ class UR5(composer.Entity):
     def reference_site(self):
         """Frame of the Cartesian impedance's pose (fixed to the base, tool-down axes)."""
         return self._reference_site
+
+    @property
+    def wrist_cameras(self) -> dict:
+        """``{"wrist_left": camera, "wrist_right": camera}`` (mjcf elements)."""
+        return dict(self._wrist_cameras)
 
     @property
     def tcp_site(self):

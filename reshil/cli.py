@@ -68,6 +68,18 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_render(args: argparse.Namespace) -> int:
+    from reshil import tasks
+
+    tasks.check_task_name(args.task)
+    result = tasks.render_scene(args.task, seed=args.seed, out=args.out, size=args.size)
+    outcome = "success" if result["success"] else f"failure ({result['failure']})"
+    print(f"{args.task}, seed {args.seed}: expert episode of {result['steps']} steps, {outcome}")
+    for path in result["images"]:
+        print(path)
+    return 0
+
+
 def _cmd_demos_collect(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -283,6 +295,21 @@ def build_parser() -> argparse.ArgumentParser:
                                   "failures")
     eval_parser.add_argument("--quiet", action="store_true", help="no progress bar")
     eval_parser.set_defaults(func=_cmd_eval)
+
+    render_parser = commands.add_parser(
+        "render", help="write PNGs of a task's scene from every camera",
+        description="Write one PNG per camera (the overview camera, the two wrist cameras, "
+                    "and the task's side camera if it has one) at reset and at the end of "
+                    "an expert episode, from the first evaluation configuration of --seed: "
+                    "a look at the robot, the object and the target. Renders offscreen "
+                    "(MUJOCO_GL=egl); no display needed.")
+    render_parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
+    render_parser.add_argument("--seed", type=int, default=0,
+                               help="picks the initial configuration (default: 0)")
+    render_parser.add_argument("--out", required=True, help="directory for the PNGs")
+    render_parser.add_argument("--size", type=int, default=256,
+                               help="image height and width in pixels, 16-480 (default: 256)")
+    render_parser.set_defaults(func=_cmd_render)
 
     demos_parser = commands.add_parser(
         "demos", help="record and inspect demonstration datasets",

@@ -15,6 +15,7 @@ import gymnasium
 GYM_IDS = {
     "reshil/PegInHoleEasy-v0": "peg_in_hole_easy",
     "reshil/PegInHoleHard-v0": "peg_in_hole_hard",
+    "reshil/VentInsertion-v0": "vent_insertion",
 }
 
 

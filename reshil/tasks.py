@@ -10,6 +10,10 @@ This is the only module of ``reshil`` that imports ``reshil_envs``: the method's
     >>> rollout = env.rollout(5)
     >>> rollout["observation"].shape
     torch.Size([5, 28])
+
+With ``obs="pixels"`` the flat ``"observation"`` holds proprioception only, and each camera
+(``wrist_left``, ``wrist_right``, and a task's own, e.g. ``side``) is a uint8 ``[H, W, 3]``
+entry of its own name.
 """
 
 from __future__ import annotations
@@ -45,14 +49,22 @@ def check_task_name(name: str) -> str:
     return name
 
 
-def load(task: str, *, seed: int | None = None, **overrides) -> reshil_envs.Environment:
-    """The raw composer environment of ``task``."""
-    return reshil_envs.load(check_task_name(task), seed=seed, **overrides)
+def load(task: str, *, seed: int | None = None, obs: str = "state",
+         image_size: int | tuple[int, int] = 84, **overrides) -> reshil_envs.Environment:
+    """The raw composer environment of ``task`` with ``obs`` observations."""
+    return reshil_envs.load(check_task_name(task), seed=seed, obs=obs, image_size=image_size,
+                            **overrides)
 
 
 def observation_keys(env: composer.Environment) -> list[str]:
-    """The observation entries that make up the flat policy observation, in order."""
-    return list(env.observation_spec().keys())
+    """The observation entries that make up the flat policy observation, in order: every
+    entry but the camera images."""
+    return [key for key, spec in env.observation_spec().items() if key not in image_keys(env)]
+
+
+def image_keys(env: composer.Environment) -> list[str]:
+    """The camera images of a pixel environment (empty with state observations)."""
+    return [key for key, spec in env.observation_spec().items() if spec.dtype == np.uint8]
 
 
 def flatten_observation(observation: dict, keys: list[str]) -> np.ndarray:
@@ -102,15 +114,18 @@ def make_env(
     *,
     seed: int | None = None,
     device: str | torch.device = "cpu",
+    obs: str = "state",
+    image_size: int | tuple[int, int] = 84,
     **overrides,
 ) -> TransformedEnv:
     """A TorchRL environment for ``task``: float32 observations concatenated into
     ``"observation"`` (order: ``observation_keys``), a float32 6-D action in [-1, 1],
-    ``"success"`` and ``"failure_reason"`` next to the observation.
+    ``"success"`` and ``"failure_reason"`` next to the observation. With
+    ``obs="pixels"``, the camera images too (uint8, ``image_size`` square or (H, W)).
 
     ``overrides`` replace fields of the task's settings (e.g. ``time_limit_s=20``).
     """
-    raw = load(task, seed=seed, **overrides)
+    raw = load(task, seed=seed, obs=obs, image_size=image_size, **overrides)
     keys = observation_keys(raw)
     base = ComposerEnv(raw, device=device)
     return TransformedEnv(base, Compose(
@@ -181,22 +196,35 @@ class GymnasiumEnv(gymnasium.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(CONTROL_HZ)}
 
     def __init__(self, task: str, render_mode: Literal["rgb_array"] | None = None,
+                 obs: str = "state", image_size: int | tuple[int, int] = 84,
                  **overrides) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
-        self._env = load(task, **overrides)
+        self._env = load(task, obs=obs, image_size=image_size, **overrides)
         self._keys = observation_keys(self._env)
-        size = sum(int(np.prod(spec.shape)) for spec in self._env.observation_spec().values())
-        self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (size,), np.float64)
+        self._images = image_keys(self._env)
+        specs = self._env.observation_spec()
+        size = sum(int(np.prod(specs[key].shape)) for key in self._keys)
+        flat = gymnasium.spaces.Box(-np.inf, np.inf, (size,), np.float64)
+        if self._images:  # pixels: {"observation": proprioception, camera: image, ...}
+            self.observation_space = gymnasium.spaces.Dict({
+                OBSERVATION_KEY: flat,
+                **{key: gymnasium.spaces.Box(0, 255, specs[key].shape, np.uint8)
+                   for key in self._images}})
+        else:
+            self.observation_space = flat
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (6,), np.float64)
 
     @property
     def composer_env(self) -> reshil_envs.Environment:
         return self._env
 
-    def _flatten(self, observation: dict) -> np.ndarray:
-        return flatten_observation(observation, self._keys)
+    def _flatten(self, observation: dict):
+        flat = flatten_observation(observation, self._keys)
+        if not self._images:
+            return flat
+        return {OBSERVATION_KEY: flat, **{key: observation[key] for key in self._images}}
 
     def _info(self) -> dict:
         task = self._env.task
@@ -352,6 +380,48 @@ def evaluate(
     results = [reshil_envs.run_episode(env, act, operator=human, config=c) for c in iterator]
     env.close()
     return summarise(results, task=task, policy=policy, operator=operator, seed=seed)
+
+
+def render_scene(task: str, *, seed: int, out, size: int = 256) -> dict:
+    """Writes one PNG per camera (``overview`` and those of ``obs="pixels"``) at reset and
+    at the end of an expert episode from the first evaluation configuration of ``seed``,
+    drawn at MuJoCo's default tessellation; returns the episode's outcome and the paths."""
+    import pathlib
+
+    from matplotlib import image
+    from reshil_envs.arena import PICTURE_QUALITY
+
+    if not 16 <= size <= 480:
+        raise ValueError(f"size must be in [16, 480] (the offscreen buffer), got {size}")
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = load(task, seed=seed)
+    quality = env.physics.model.vis.quality  # before the first image builds the GL context
+    for name, value in PICTURE_QUALITY.items():
+        setattr(quality, name, value)
+    cameras = {"overview": "overview", **{
+        name: int(env.physics.bind(camera).element_id)
+        for name, camera in env.task.cameras.items()}}
+    paths = []
+
+    def snapshot(moment: str) -> None:
+        for name, camera in cameras.items():
+            path = out / f"{name}_{moment}.png"
+            image.imsave(path, env.physics.render(size, size, camera_id=camera))
+            paths.append(str(path))
+
+    env.task.set_next_initial_config(reshil_envs.evaluation_configs(env, 1, seed)[0])
+    timestep = env.reset()
+    expert = reshil_envs.make_expert(env)
+    snapshot("reset")
+    while not timestep.last():
+        timestep = env.step(expert())
+    snapshot("end")
+    result = {"task": task, "seed": seed, "success": bool(env.task.success),
+              "steps": int(env.task.steps), "failure": env.task.failure.name.lower(),
+              "images": paths}
+    env.close()
+    return result
 
 
 def collect_demonstrations(task: str, *, episodes: int, seed: int,

@@ -18,7 +18,8 @@ def _run(capsys, *argv):
 def test_tasks_json(capsys):
     code, out, _ = _run(capsys, "tasks", "--json")
     assert code == 0
-    assert json.loads(out) == {"tasks": ["peg_in_hole_easy", "peg_in_hole_hard"]}
+    assert json.loads(out) == {"tasks": ["peg_in_hole_easy", "peg_in_hole_hard",
+                                         "vent_insertion"]}
 
 
 def test_eval_json_has_the_documented_fields(capsys):
@@ -48,7 +49,10 @@ def test_eval_table_output(capsys):
 
 @pytest.mark.parametrize("argv, message", [
     (["eval", "--task", "nope", "--policy", "expert"],
-     "unknown task 'nope'; registered tasks: peg_in_hole_easy, peg_in_hole_hard"),
+     "unknown task 'nope'; registered tasks: peg_in_hole_easy, peg_in_hole_hard, "
+     "vent_insertion"),
+    (["render", "--task", "peg_in_hole_easy", "--out", "unused", "--size", "4"],
+     "size must be in [16, 480]"),
     (["eval", "--task", "peg_in_hole_easy", "--policy", "greedy"],
      "unknown policy 'greedy'; valid policies: expert, random, zero"),
     (["eval", "--task", "peg_in_hole_easy", "--policy", "zero", "--episodes", "0"],
@@ -62,7 +66,22 @@ def test_bad_input_is_a_clear_error_not_a_traceback(capsys, argv, message):
     assert message in err and "Traceback" not in err
 
 
-@pytest.mark.parametrize("command", [[], ["tasks"], ["eval"]])
+def test_render_writes_a_png_per_camera_at_reset_and_at_the_end(capsys, tmp_path):
+    from matplotlib import image
+
+    code, out, _ = _run(capsys, "render", "--task", "vent_insertion", "--seed", "0",
+                        "--out", str(tmp_path), "--size", "48")
+    assert code == 0
+    assert "expert episode" in out and "success" in out
+    names = sorted(path.name for path in tmp_path.iterdir())
+    assert names == sorted(f"{camera}_{moment}.png" for moment in ("reset", "end")
+                           for camera in ("overview", "wrist_left", "wrist_right"))
+    reset, end = (image.imread(tmp_path / f"wrist_left_{m}.png") for m in ("reset", "end"))
+    assert reset.shape[:2] == (48, 48) and reset.std() > 0.05
+    assert not (reset == end).all()  # the lid moved into the vent
+
+
+@pytest.mark.parametrize("command", [[], ["tasks"], ["eval"], ["render"]])
 def test_help(capsys, command):
     with pytest.raises(SystemExit) as exit_info:
         cli.main([*command, "--help"])

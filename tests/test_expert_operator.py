@@ -11,7 +11,7 @@ import reshil_envs
 from reshil_envs import OperatorSettings, SimulatedOperator
 from reshil_envs.operator import Assessment
 
-from conftest import PEG_TASKS
+from conftest import TASKS
 
 
 def _run(task, policy_name, *, operator: bool, episodes: int, seed: int = 0):
@@ -27,20 +27,20 @@ def _run(task, policy_name, *, operator: bool, episodes: int, seed: int = 0):
     return success, ratio
 
 
-@pytest.mark.parametrize("task", PEG_TASKS)
+@pytest.mark.parametrize("task", TASKS)
 def test_expert_solves_the_task(task):
     success, _ = _run(task, "expert", operator=False, episodes=20)
     assert success >= 0.95
 
 
-@pytest.mark.parametrize("task", PEG_TASKS)
+@pytest.mark.parametrize("task", TASKS)
 def test_operator_rescues_a_random_policy_without_driving_everything(task):
     success, ratio = _run(task, "random", operator=True, episodes=20)
     assert success >= 0.8
     assert 0.05 < ratio < 0.95
 
 
-@pytest.mark.parametrize("task", PEG_TASKS)
+@pytest.mark.parametrize("task", TASKS)
 def test_random_policy_alone_fails(task):
     success, _ = _run(task, "random", operator=False, episodes=20)
     assert success < 0.1

@@ -14,8 +14,9 @@ from reshil_envs.peg_in_hole import EASY, HARD, PegInHoleSettings
 from conftest import aligned_config, reset_to
 
 
-def test_registry_lists_both_peg_tasks():
-    assert reshil_envs.task_names() == ["peg_in_hole_easy", "peg_in_hole_hard"]
+def test_registry_lists_every_task():
+    assert reshil_envs.task_names() == ["peg_in_hole_easy", "peg_in_hole_hard",
+                                        "vent_insertion"]
 
 
 def test_unknown_task_lists_the_valid_ones():

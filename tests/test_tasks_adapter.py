@@ -13,17 +13,23 @@ import reshil_envs
 from reshil import gym_registration
 from reshil.tasks import ComposerEnv, make_env, observation_keys
 
-from conftest import PEG_TASKS
+from conftest import TASKS
+
+STATE_DIMS = {"peg_in_hole_easy": 28, "peg_in_hole_hard": 28, "vent_insertion": 29}
 
 
-@pytest.mark.parametrize("task", PEG_TASKS)
+def test_every_task_has_a_documented_state_size():
+    assert sorted(STATE_DIMS) == reshil_envs.task_names()
+
+
+@pytest.mark.parametrize("task", TASKS)
 def test_torchrl_env_specs_hold(task):
     env = make_env(task, seed=0)
     check_env_specs(env)
     rollout = env.rollout(4)
     assert rollout["observation"].dtype == torch.float32
     assert rollout["next", "reward"].dtype == torch.float32
-    assert rollout["observation"].shape == (4, 28)
+    assert rollout["observation"].shape == (4, STATE_DIMS[task])
 
 
 def test_torchrl_rollouts_with_the_same_seed_are_identical():
