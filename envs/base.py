@@ -60,6 +60,9 @@ class Environment(composer.Environment):
 class InsertionTask(composer.Task, abc.ABC):
     """Base of the UR5 tasks: a grasped object, a Cartesian action, sparse reward.
 
+    ``approach_via_point``: whether the human-like demonstrator may take a detour above the
+    goal on its way (``False`` where the path itself is the task, as in cable routing).
+
     Subclasses build the props, set ``_controller_bounds``, and implement
     ``_initialize_object``, ``_check_success``, ``_check_task_failure`` and
     ``_task_observables``.
@@ -70,6 +73,8 @@ class InsertionTask(composer.Task, abc.ABC):
       jam_steps: consecutive control steps above ``jam_force_n`` that fail the episode.
       controller: Cartesian controller limits.
     """
+
+    approach_via_point = True
 
     def __init__(
         self,

@@ -93,7 +93,8 @@ class Demonstrator:
             return np.clip(0.3 * self._drift, -1.0, 1.0)  # a hand at rest still drifts
         if r.uniform() < s.hesitation_probability:
             self._pause = int(r.randint(s.hesitation_steps[0], s.hesitation_steps[1] + 1))
-        action = self._via_point_action() if self._via_pending else None
+        action = (self._via_point_action()
+                  if self._via_pending and task.approach_via_point else None)
         if action is None:
             action = self.gain / self._expert.settings.gain * self._expert()
         noise = self._drift + r.normal(0.0, s.jitter, 6)

@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 
 from . import geometry
+from .cable import CableRouting
 from .peg_in_hole import PegInHole
 from .props import CHAMFER_M
 from .vent import LID_HALF_LENGTH_M, OPENING_HALF_M, VentInsertion
@@ -177,6 +178,86 @@ class VentExpert:
         return np.concatenate([_limit(translation, speed), _limit(rotation, 1.0)])
 
 
+@dataclasses.dataclass(frozen=True)
+class CableExpertSettings:
+    """Gains and path of the cable expert (units in the names)."""
+
+    gain: float = 0.8
+    route_radius_m: float = 0.06  # the plug's tip circles the post at this radius ...
+    route_height_m: float = 0.02  # ... this high above the table, below the post's top
+    route_step_deg: float = 35.0  # how far ahead on the circle it aims
+    wound_deg: float = 230.0  # winding it makes before heading for the socket
+    hover_m: float = 0.025  # tip height above the socket while aligning
+    lateral_tol_m: float = 0.0015
+    angle_tol_rad: float = np.deg2rad(2.0)
+    insert_speed: float = 0.4
+    insert_overshoot_m: float = 0.005
+
+    def __post_init__(self) -> None:
+        if not 0 < self.gain <= 1:
+            raise ValueError(f"gain must be in (0, 1], got {self.gain}")
+
+
+class CableExpert:
+    """Circles the post counter-clockwise with the plug low, so that the cable winds around
+    it, until the cable is wound ``wound_deg``; then brings the plug over the socket, turns
+    it square to the socket and pushes it in. From a plug stuck on the socket's rim it backs
+    up and aligns again. It reads the cable's and the post's true state (privileged)."""
+
+    def __init__(self, env, settings: CableExpertSettings = CableExpertSettings()) -> None:
+        if not isinstance(env.task, CableRouting):
+            raise TypeError(f"CableExpert needs a CableRouting task, got {type(env.task)}")
+        self._env = env
+        self.settings = settings
+        self.aim_offset_m = np.zeros(3)  # where it believes the socket is, as for the peg
+        self._heading_for_socket = False
+
+    def reset(self) -> None:
+        self.aim_offset_m = np.zeros(3)
+        self._heading_for_socket = False
+
+    def __call__(self, observation=None) -> np.ndarray:
+        task, physics, s = self._env.task, self._env.physics, self.settings
+        tcp_pos, tcp_rot = task.tcp_pose(physics)
+        tip = task.tool_point(physics)
+        target_rot = task.controller.nominal_rotation  # square to the socket
+        post = task.post_position(physics)
+        winding = task.winding_deg(physics)
+        if winding >= s.wound_deg:
+            self._heading_for_socket = True
+        elif winding < task.settings.routed_deg:
+            self._heading_for_socket = False  # the cable slipped off: wind it again
+        speed = 1.0
+        if not self._heading_for_socket:
+            offset = tip[:2] - post[:2]
+            angle = np.arctan2(offset[1], offset[0]) + np.deg2rad(s.route_step_deg)
+            target_tip = np.array([*(post[:2] + s.route_radius_m * np.array(
+                [np.cos(angle), np.sin(angle)])), s.route_height_m])
+            if tip[2] < s.route_height_m - 0.005 and task.tip_in_socket_frame(physics)[2] > -0.01:
+                target_tip = tip + np.array([0.0, 0.0, 0.03])  # out of the socket first
+        else:
+            entrance, entrance_rot = task.goal_pose(physics)
+            entrance = entrance + entrance_rot @ self.aim_offset_m
+            local = entrance_rot.T @ (tip - entrance) - self.aim_offset_m
+            lateral = float(np.hypot(local[0], local[1]))
+            angle = float(np.linalg.norm(geometry.matrix_to_rotvec(target_rot @ tcp_rot.T)))
+            aligned = lateral < s.lateral_tol_m and angle < s.angle_tol_rad
+            if local[2] > -0.001 and not (aligned or lateral < 2 * s.lateral_tol_m):
+                depth = -s.hover_m  # on the rim: back out
+            elif aligned or (local[2] > -s.hover_m - 0.002 and lateral < 2 * s.lateral_tol_m):
+                depth = task.settings.success_depth_m + s.insert_overshoot_m
+                speed = s.insert_speed
+            else:
+                depth = -max(s.hover_m, -local[2])
+            target_tip = entrance + entrance_rot @ np.array([0.0, 0.0, depth])
+        target_tcp = target_tip - target_rot @ tcp_rot.T @ (tip - tcp_pos)
+        limits = task.controller.settings
+        translation = s.gain * (target_tcp - tcp_pos) / limits.max_translation_m
+        rotation = s.gain * geometry.matrix_to_rotvec(target_rot @ tcp_rot.T) \
+            / limits.max_rotation_rad
+        return np.concatenate([_limit(translation, speed), _limit(rotation, 1.0)])
+
+
 def _limit(vector: np.ndarray, bound: float) -> np.ndarray:
     """Scales ``vector`` down (keeping its direction) so no component exceeds ``bound``."""
     peak = float(np.max(np.abs(vector)))
@@ -189,4 +270,6 @@ def make_expert(env):
         return PegInHoleExpert(env)
     if isinstance(env.task, VentInsertion):
         return VentExpert(env)
+    if isinstance(env.task, CableRouting):
+        return CableExpert(env)
     raise TypeError(f"no scripted expert for task {type(env.task).__name__}")

@@ -28,6 +28,7 @@ import numpy as np
 
 from . import geometry
 from .experts import make_expert
+from .cable import CableRouting
 from .peg_in_hole import PegInHole
 from .vent import LID_HALF_LENGTH_M, OPENING_HALF_M, PANEL_THICKNESS_M, VentInsertion
 
@@ -154,11 +155,48 @@ class VentMonitor:
         return Assessment(progress=progress, dangers=tuple(dangers), committed=a_in)
 
 
+class CableMonitor:
+    """Progress and danger for the cable tasks, from privileged state. Progress: the arc
+    the plug still has to travel around the post to wind the cable (at the expert's routing
+    radius), then the distance of the plug's tip to its place in the socket."""
+
+    ROUTE_RADIUS_M = 0.06  # the expert's
+    WOUND_DEG = 230.0
+
+    def __init__(self, env, settings: OperatorSettings) -> None:
+        self._env = env
+        self._settings = settings
+
+    def assess(self, proposed_action: np.ndarray) -> Assessment:
+        task, physics, s = self._env.task, self._env.physics, self._settings
+        winding = task.winding_deg(physics)
+        routed = task.routed(physics)
+        tip = task.tip_in_socket_frame(physics)  # z: depth into the socket
+        lateral = float(np.hypot(tip[0], tip[1]))
+        force = float(np.linalg.norm(task.wrench[:3]))
+        point = task.tool_point(physics)
+        from_post = float(np.linalg.norm(point[:2] - task.post_position(physics)[:2]))
+        dangers = []
+        if force > s.force_warning_n:
+            dangers.append("force")
+        if not routed and lateral < 0.03 and -tip[2] < s.near_height_m:
+            dangers.append("wrong side")  # about to plug in a cable that is not routed
+        if from_post > 3 * s.region_radius_m or point[2] > s.region_height_m + 0.05:
+            dangers.append("region")
+        to_wind = np.deg2rad(max(self.WOUND_DEG - winding, 0.0)) * self.ROUTE_RADIUS_M
+        to_insert = lateral + max(task.settings.success_depth_m - tip[2], 0.0)
+        progress = to_wind + to_insert
+        return Assessment(progress=progress, dangers=tuple(dangers),
+                          committed=routed and tip[2] > 0.0)
+
+
 def make_monitor(env, settings: OperatorSettings):
     if isinstance(env.task, PegInHole):
         return PegMonitor(env, settings)
     if isinstance(env.task, VentInsertion):
         return VentMonitor(env, settings)
+    if isinstance(env.task, CableRouting):
+        return CableMonitor(env, settings)
     raise TypeError(f"no operator monitor for task {type(env.task).__name__}")
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Callable
 
 from .base import DEFAULT_IMAGE_SIZE, Environment, InsertionTask
+from .cable import cable_2cam, cable_3cam
 from .peg_in_hole import peg_in_hole_easy, peg_in_hole_hard
 from .vent import vent_insertion
 
@@ -12,6 +13,8 @@ _TASKS: dict[str, Callable[..., InsertionTask]] = {
     "peg_in_hole_easy": peg_in_hole_easy,
     "peg_in_hole_hard": peg_in_hole_hard,
     "vent_insertion": vent_insertion,
+    "cable_2cam": cable_2cam,
+    "cable_3cam": cable_3cam,
 }
 
 

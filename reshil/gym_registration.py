@@ -16,6 +16,8 @@ GYM_IDS = {
     "reshil/PegInHoleEasy-v0": "peg_in_hole_easy",
     "reshil/PegInHoleHard-v0": "peg_in_hole_hard",
     "reshil/VentInsertion-v0": "vent_insertion",
+    "reshil/Cable2Cam-v0": "cable_2cam",
+    "reshil/Cable3Cam-v0": "cable_3cam",
 }
 
 

@@ -10,7 +10,8 @@ from reshil import base_policy, demos
 from reshil.base_policy import ACTConfig
 
 PEG_TASKS = ("peg_in_hole_easy", "peg_in_hole_hard")
-TASKS = (*PEG_TASKS, "vent_insertion")  # every registered task
+CABLE_TASKS = ("cable_2cam", "cable_3cam")
+TASKS = (*PEG_TASKS, "vent_insertion", *CABLE_TASKS)  # every registered task
 TINY_ACT = ACTConfig(chunk_size=4, hidden_dim=32, nheads=4, num_encoder_layers=1,
                      num_decoder_layers=1, latent_dim=8, iterations=5, batch_size=16)
 

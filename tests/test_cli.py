@@ -18,8 +18,8 @@ def _run(capsys, *argv):
 def test_tasks_json(capsys):
     code, out, _ = _run(capsys, "tasks", "--json")
     assert code == 0
-    assert json.loads(out) == {"tasks": ["peg_in_hole_easy", "peg_in_hole_hard",
-                                         "vent_insertion"]}
+    assert json.loads(out) == {"tasks": ["cable_2cam", "cable_3cam", "peg_in_hole_easy",
+                                         "peg_in_hole_hard", "vent_insertion"]}
 
 
 def test_eval_json_has_the_documented_fields(capsys):
@@ -49,8 +49,8 @@ def test_eval_table_output(capsys):
 
 @pytest.mark.parametrize("argv, message", [
     (["eval", "--task", "nope", "--policy", "expert"],
-     "unknown task 'nope'; registered tasks: peg_in_hole_easy, peg_in_hole_hard, "
-     "vent_insertion"),
+     "unknown task 'nope'; registered tasks: cable_2cam, cable_3cam, peg_in_hole_easy, "
+     "peg_in_hole_hard, vent_insertion"),
     (["render", "--task", "peg_in_hole_easy", "--out", "unused", "--size", "4"],
      "size must be in [16, 480]"),
     (["eval", "--task", "peg_in_hole_easy", "--policy", "greedy"],

@@ -11,7 +11,13 @@ import reshil_envs
 from reshil_envs import OperatorSettings, SimulatedOperator
 from reshil_envs.operator import Assessment
 
-from conftest import TASKS
+from conftest import CABLE_TASKS, TASKS
+
+
+def _episodes(task: str) -> int:
+    """20 episodes; 8 for the cable tasks (up to 210 steps each, the slowest physics). The
+    50-episode figures come from `reshil eval` (README)."""
+    return 8 if task in CABLE_TASKS else 20
 
 
 def _run(task, policy_name, *, operator: bool, episodes: int, seed: int = 0):
@@ -29,20 +35,20 @@ def _run(task, policy_name, *, operator: bool, episodes: int, seed: int = 0):
 
 @pytest.mark.parametrize("task", TASKS)
 def test_expert_solves_the_task(task):
-    success, _ = _run(task, "expert", operator=False, episodes=20)
+    success, _ = _run(task, "expert", operator=False, episodes=_episodes(task))
     assert success >= 0.95
 
 
 @pytest.mark.parametrize("task", TASKS)
 def test_operator_rescues_a_random_policy_without_driving_everything(task):
-    success, ratio = _run(task, "random", operator=True, episodes=20)
+    success, ratio = _run(task, "random", operator=True, episodes=_episodes(task))
     assert success >= 0.8
     assert 0.05 < ratio < 0.95
 
 
 @pytest.mark.parametrize("task", TASKS)
 def test_random_policy_alone_fails(task):
-    success, _ = _run(task, "random", operator=False, episodes=20)
+    success, _ = _run(task, "random", operator=False, episodes=_episodes(task))
     assert success < 0.1
 
 

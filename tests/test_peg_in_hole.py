@@ -15,12 +15,12 @@ from conftest import aligned_config, reset_to
 
 
 def test_registry_lists_every_task():
-    assert reshil_envs.task_names() == ["peg_in_hole_easy", "peg_in_hole_hard",
-                                        "vent_insertion"]
+    assert reshil_envs.task_names() == ["cable_2cam", "cable_3cam", "peg_in_hole_easy",
+                                        "peg_in_hole_hard", "vent_insertion"]
 
 
 def test_unknown_task_lists_the_valid_ones():
-    with pytest.raises(ValueError, match="peg_in_hole_easy, peg_in_hole_hard"):
+    with pytest.raises(ValueError, match="peg_in_hole_easy, peg_in_hole_hard, vent_insertion"):
         reshil_envs.load("peg_in_a_haystack")
 
 
