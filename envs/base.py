@@ -315,6 +315,12 @@ class InsertionTask(composer.Task, abc.ABC):
         data, i = physics.data.ptr, self._tcp_site_id
         return data.site_xpos[i].copy(), data.site_xmat[i].reshape(3, 3).copy()
 
+    def _observe_target(self, physics) -> np.ndarray:
+        """``target_pos``: the goal relative to the TCP as a fixed camera's pose estimate
+        gives it, with the configuration's per-episode ``target_error``."""
+        goal = self.goal_pose(physics)[0]
+        return goal + np.array(self.initial_config.target_error) - self.tcp_pose(physics)[0]
+
     def _observe_tcp_pose(self, physics) -> np.ndarray:
         position, rotation = self.tcp_pose(physics)
         offset = geometry.matrix_to_rotvec(rotation @ self.controller.nominal_rotation.T)
@@ -371,6 +377,18 @@ class CameraImage:
                                   camera_id=int(physics.bind(self._element).element_id))
             self._physics = physics
         return self._camera.render().copy()
+
+
+def check_settings(settings, non_negative: tuple[str, ...]) -> None:
+    """The checks every task's settings share: the named fields are >= 0, and the start
+    box ``start_offset_low`` <= ``start_offset_high`` componentwise."""
+    for name in non_negative:
+        if getattr(settings, name) < 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(settings, name)}")
+    low, high = settings.start_offset_low, settings.start_offset_high
+    if not all(lo <= hi for lo, hi in zip(low, high)):
+        raise ValueError(f"start_offset_low {low} must be <= start_offset_high {high} "
+                         "componentwise")
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

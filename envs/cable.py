@@ -4,8 +4,11 @@ The cable is a 1-D ``flexcomp`` (MuJoCo 4 removed ``<composite>`` and the cable 
 NOTES.md): a chain of vertices held at fixed spacing by edge equality constraints, pinned at
 one end to a clamp on the table, its other end joined (a ``connect`` equality) to a
 right-angle plug that the gripper holds. It has no bending stiffness: flex elasticity in
-1-D adds a hinge body per edge and costs 3x the simulation time (``benchmarks/env_speed.py``
-was measured both ways), and a limp cable routes the way a real one does around a post.
+1-D adds a hinge body per edge, needs the ``discrete`` integrator and makes the step several
+times dearer (``benchmarks/cable_physics.py`` measures the variants), and a limp cable
+routes the way a real one does around a post. Without elasticity the task runs
+``implicitfast`` at 10.2 ms physics steps, under which the arm's impedance is stable; with
+``discrete`` at that step it is not (the same benchmark: jams at the force limit).
 
 The task, seen from above: the clamp is south-west of a vertical post, the socket north-west
 of it. Routed means the cable winds around the post counter-clockwise, from the clamp past
@@ -45,7 +48,7 @@ from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
 from . import geometry
-from .base import InsertionTask
+from .base import InsertionTask, check_settings
 from .controller import ControllerSettings
 from .props import PART_FRICTION, opening_walls
 from .ur5 import TOOL_DOWN_ROTATION
@@ -87,7 +90,7 @@ class CableSettings:
     start_offset_low: tuple[float, float, float] = (-0.05, -0.13, 0.08)
     start_offset_high: tuple[float, float, float] = (0.01, -0.08, 0.11)  # TCP - post base
     max_placement_m: float = 0.015  # post and socket, each axis
-    time_limit_s: float = 30.0  # 210 steps; the expert takes ~8-10 s
+    time_limit_s: float = 30.0  # 210 steps; the expert takes ~5.6 s
     jam_force_n: float = 50.0
     jam_steps: int = 3
     routed_deg: float = 200.0  # winding of the cable around the post, counter-clockwise
@@ -98,10 +101,8 @@ class CableSettings:
     controller: ControllerSettings = ControllerSettings()
 
     def __post_init__(self) -> None:
-        for name in ("max_grasp_offset_m", "max_gripper_yaw_deg", "max_placement_m",
-                     "target_noise_m", "grasp_noise_m", "keypoint_noise_m"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        check_settings(self, ("max_grasp_offset_m", "max_gripper_yaw_deg", "max_placement_m",
+                              "target_noise_m", "grasp_noise_m", "keypoint_noise_m"))
         if not 0 < self.success_depth_m < SOCKET_DEPTH_M:
             raise ValueError(f"success_depth_m must be in (0, {SOCKET_DEPTH_M}), got "
                              f"{self.success_depth_m}")
@@ -159,13 +160,14 @@ class CableRouting(InsertionTask):
         super().__init__(time_limit_s=settings.time_limit_s, jam_force_n=settings.jam_force_n,
                          jam_steps=settings.jam_steps, controller=settings.controller)
         self.settings = settings
-        # The cable's 63 degrees of freedom and its contacts cost most of the step; at 10.2 ms
-        # physics steps it is as stable as at 5.1 ms here (tests/test_cable.py), at half the cost.
+        # The cable's 63 degrees of freedom and its contacts cost most of the step: run half
+        # as many physics steps as the peg (benchmarks/cable_physics.py).
         control_timestep = self.control_timestep
         self.set_timesteps(control_timestep=control_timestep,
                            physics_timestep=control_timestep / CABLE_SUBSTEPS)
         root = self._arena.mjcf_model
-        # Flex elasticity needs the discrete integrator (implicitfast refuses it; NOTES.md).
+        # implicitfast: the arm's damping integrated implicitly, stable at 10.2 ms. (Flex
+        # elasticity would need "discrete"; this cable has none, see the module docstring.)
         root.option.integrator = "implicitfast"
         self._arena.table.conaffinity = 1 | CABLE_BIT
         self._plug = Plug()
@@ -352,9 +354,6 @@ class CableRouting(InsertionTask):
         # the tracker's error for the observation after this step, from the task's stream
         self._keypoint_noise = random_state.normal(0.0, self.settings.keypoint_noise_m, 12)
 
-    def _observe_target(self, physics) -> np.ndarray:
-        entrance = self.goal_pose(physics)[0]
-        return entrance + np.array(self.initial_config.target_error) - self.tcp_pose(physics)[0]
 
     def _observe_keypoints(self, physics) -> np.ndarray:
         # four inner points: the clamp is fixed and the last vertex is at the plug
@@ -383,7 +382,7 @@ def _slack_curve(start: np.ndarray, end: np.ndarray, length: float, n: int,
     side = np.array([-chord[1], chord[0]]) / span
     if side @ (away_from[:2] - (start[:2] + below_end[:2]) / 2) > 0:
         side = -side
-    t = np.linspace(0.0, 1.0, 400)
+    t = np.linspace(0.0, 1.0, 200)
 
     def walk(amplitude: float) -> tuple[np.ndarray, float]:
         """Steps of ``spacing`` along the path; returns the points and how far past
@@ -393,13 +392,15 @@ def _slack_curve(start: np.ndarray, end: np.ndarray, length: float, n: int,
         points = [path[0]]
         k = 1
         for _ in range(n - 1):
-            while k < len(path) - 1 and np.linalg.norm(path[k] - points[-1]) < spacing:
-                k += 1
-            a, b = path[k - 1], path[k]
-            if np.linalg.norm(b - points[-1]) < spacing:  # ran off the end of the path
-                points.append(points[-1] + spacing * (b - points[-1])
-                              / max(np.linalg.norm(b - points[-1]), 1e-12))
+            # the first path point at least ``spacing`` from the last point placed
+            far = np.nonzero(np.linalg.norm(path[k:] - points[-1], axis=1) >= spacing)[0]
+            if len(far) == 0:  # ran off the end of the path: carry on straight
+                step = path[-1] - points[-1]
+                points.append(points[-1] + spacing * step / max(np.linalg.norm(step), 1e-12))
+                k = len(path)
                 continue
+            k += int(far[0])
+            a, b = path[k - 1], path[k]
             # the point on segment a-b at distance ``spacing`` from the last point
             d, f = b - a, a - points[-1]
             qa, qb, qc = d @ d, 2 * f @ d, f @ f - spacing ** 2
@@ -410,7 +411,7 @@ def _slack_curve(start: np.ndarray, end: np.ndarray, length: float, n: int,
         return points, along
 
     low, high = 0.0, length  # bisect the bow so that the last point lands on ``end``
-    for _ in range(50):
+    for _ in range(30):  # to 0.4 nm
         mid = (low + high) / 2
         if walk(mid)[1] > 0:  # overshoots: bow more to use up the length
             low = mid

@@ -27,7 +27,7 @@ import numpy as np
 from dm_control.composer.observation import observable
 
 from . import geometry
-from .base import InsertionTask
+from .base import InsertionTask, check_settings
 from .controller import ControllerSettings
 from .props import HOLE_CLEARANCE_M, PEG_HALF_WIDTH_M, HoleBlock, Peg
 from .ur5 import TOOL_DOWN_ROTATION
@@ -56,14 +56,8 @@ class PegInHoleSettings:
     controller: ControllerSettings = ControllerSettings()
 
     def __post_init__(self) -> None:
-        for name in ("max_peg_tilt_deg", "max_gripper_tilt_deg", "target_noise_m",
-                     "tilt_estimate_noise_deg"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not all(lo <= hi for lo, hi in zip(self.start_offset_low, self.start_offset_high)):
-            raise ValueError(
-                f"start_offset_low {self.start_offset_low} must be <= start_offset_high "
-                f"{self.start_offset_high} componentwise")
+        check_settings(self, ("max_peg_tilt_deg", "max_gripper_tilt_deg", "target_noise_m",
+                              "tilt_estimate_noise_deg"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,10 +173,6 @@ class PegInHole(InsertionTask):
                                           + self.initial_config.tilt_estimate_error_rad])),
         }
 
-    def _observe_target(self, physics) -> np.ndarray:
-        entrance = self.entrance_pose(physics)[0]
-        tcp = self.tcp_pose(physics)[0]
-        return entrance + np.array(self.initial_config.target_error) - tcp
 
 
 def peg_in_hole_easy(**overrides) -> PegInHole:

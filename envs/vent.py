@@ -39,7 +39,7 @@ from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
 from . import geometry
-from .base import InsertionTask
+from .base import InsertionTask, check_settings
 from .controller import ControllerSettings
 from .props import PART_FRICTION, opening_walls
 from .ur5 import TOOL_DOWN_ROTATION
@@ -73,7 +73,7 @@ class VentSettings:
     max_gripper_yaw_deg: float = 15.0  # initial TCP yaw about the vertical
     start_offset_low: tuple[float, float, float] = (-0.04, -0.04, 0.08)
     start_offset_high: tuple[float, float, float] = (0.04, 0.04, 0.12)  # TCP - opening, m
-    time_limit_s: float = 15.0  # 105 steps; the expert takes ~4-5 s
+    time_limit_s: float = 15.0  # 105 steps; the expert takes ~3.8 s
     jam_force_n: float = 50.0
     jam_steps: int = 3
     edge_in_depth_m: float = 0.004  # an edge's bottom corners this far below the top face
@@ -84,17 +84,11 @@ class VentSettings:
     controller: ControllerSettings = ControllerSettings()
 
     def __post_init__(self) -> None:
-        for name in ("max_grasp_offset_m", "max_lid_tilt_deg", "max_gripper_yaw_deg",
-                     "target_noise_m", "grasp_noise_m", "tilt_estimate_noise_deg"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        check_settings(self, ("max_grasp_offset_m", "max_lid_tilt_deg", "max_gripper_yaw_deg",
+                              "target_noise_m", "grasp_noise_m", "tilt_estimate_noise_deg"))
         if not 0 < self.edge_in_depth_m < PANEL_THICKNESS_M:
             raise ValueError(f"edge_in_depth_m must be in (0, {PANEL_THICKNESS_M}), got "
                              f"{self.edge_in_depth_m}")
-        if not all(lo <= hi for lo, hi in zip(self.start_offset_low, self.start_offset_high)):
-            raise ValueError(
-                f"start_offset_low {self.start_offset_low} must be <= start_offset_high "
-                f"{self.start_offset_high} componentwise")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -329,10 +323,6 @@ class VentInsertion(InsertionTask):
             "lid_grasp_estimate": observable.Generic(self._observe_grasp),
         }
 
-    def _observe_target(self, physics) -> np.ndarray:
-        opening = self.opening_pose(physics)[0]
-        tcp = self.tcp_pose(physics)[0]
-        return opening + np.array(self.initial_config.target_error) - tcp
 
     def _observe_grasp(self, physics) -> np.ndarray:
         c = self.initial_config

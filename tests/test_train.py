@@ -10,8 +10,10 @@ import pytest
 import torch
 
 import reshil_recipes
-from reshil import cli, demos, train
+from reshil import base_policy, cli, demos, train
 from reshil.config import TrainConfig
+
+from conftest import TINY_ACT
 
 def _train(capsys, *argv):
     code = cli.main(["train", *argv, "--quiet"])
@@ -171,3 +173,23 @@ def test_your_own_demos_fill_the_demo_buffer_and_need_their_base(tiny, tmp_path)
     with pytest.raises(ValueError, match="holds peg_in_hole_hard demonstrations"):
         reshil_recipes.RECIPES["res_hil"].build(
             TrainConfig.from_overrides([*tiny, f"demos={other}"]), progress=False)
+
+
+@pytest.mark.parametrize("task", ["vent_insertion", "cable_3cam"])
+def test_the_other_tasks_train_end_to_end(task, tiny, tmp_path, capsys):
+    dataset = tmp_path / "demos"
+    demos.collect(task, episodes=2, seed=0, out=dataset)
+    data, metadata = demos.load_dataset(dataset)
+    checkpoint = base_policy.save_checkpoint(tmp_path / "act.pt",
+                                             base_policy.pretrain(data, metadata, TINY_ACT))
+    overrides = [item for item in tiny if not item.startswith("base_checkpoint=")]
+    run_dir = tmp_path / "run"
+    code, out = _train(capsys, "res_hil", *overrides, f"task={task}",
+                       f"base_checkpoint={checkpoint}", "--out", str(run_dir))
+    assert code == 0, out.err
+    rows = _metrics(run_dir)
+    assert [int(r["transitions"]) for r in rows] == [0, 30, 60]
+    code = cli.main(["eval", "--task", task, "--policy", f"run:{run_dir}", "--episodes", "2",
+                     "--seed", "0", "--json", "--quiet"])
+    assert code == 0
+    assert json.loads(capsys.readouterr().out)["success_rate"] == float(rows[-1]["success_rate"])
