@@ -4,9 +4,9 @@ The cable is a 1-D ``flexcomp`` (MuJoCo 4 removed ``<composite>`` and the cable 
 NOTES.md): a chain of vertices held at fixed spacing by edge equality constraints, pinned at
 one end to a clamp on the table, its other end joined (a ``connect`` equality) to a
 right-angle plug that the gripper holds. It has no bending stiffness: flex elasticity in
-1-D adds a hinge body per edge, needs the ``discrete`` integrator and makes the step several
-times dearer (``benchmarks/cable_physics.py`` measures the variants), and a limp cable
-routes the way a real one does around a post. Without elasticity the task runs
+1-D adds a hinge body per edge, needs the ``discrete`` integrator and runs at 0.43x the
+speed of the cable as it ships (``benchmarks/cable_physics.py`` measures the variants), and
+a limp cable routes the way a real one does around a post. Without elasticity the task runs
 ``implicitfast`` at 10.2 ms physics steps, under which the arm's impedance is stable; with
 ``discrete`` at that step it is not (the same benchmark: jams at the force limit).
 
