@@ -87,6 +87,30 @@ def time_physics_calls(task: str, control_steps: int = 200) -> tuple[float, floa
     return per_call, batched
 
 
+def time_render(task: str, image_size: int, images: int = 100) -> tuple[float, float]:
+    """Milliseconds per wrist-camera image: a kept renderer (what pixel observations use)
+    and ``physics.render``, which builds a camera for every image (what dm_control's
+    ``MJCFCamera`` observable does)."""
+    from reshil_envs.base import CameraImage
+
+    env = load(task, seed=0)
+    env.reset()
+    physics, camera = env.physics, env.task.cameras["wrist_left"]
+    kept = CameraImage(camera, image_size, image_size)
+    kept(physics)  # the first image makes the GL context
+    start = time.perf_counter()
+    for _ in range(images):
+        kept(physics)
+    kept_ms = (time.perf_counter() - start) / images * 1e3
+    camera_id = int(physics.bind(camera).element_id)
+    start = time.perf_counter()
+    for _ in range(images):
+        physics.render(image_size, image_size, camera_id=camera_id)
+    fresh_ms = (time.perf_counter() - start) / images * 1e3
+    env.close()
+    return kept_ms, fresh_ms
+
+
 def measure(task: str, obs: str, args: argparse.Namespace) -> dict:
     actions = free_motion_actions(args.steps)
     raw, wrapped, ratios = [], [], []
@@ -110,6 +134,10 @@ def measure(task: str, obs: str, args: argparse.Namespace) -> dict:
                                               - 1 / statistics.median(raw)),
         "steps_in_contact": contacts,
     }
+    if obs == "pixels":
+        kept_ms, fresh_ms = time_render(task, args.image_size)
+        result["ms_per_image_kept_renderer"] = kept_ms
+        result["ms_per_image_physics_render"] = fresh_ms
     if obs == "state":
         per_call, batched = time_physics_calls(task)
         result["physics_us_per_control_step_one_call_per_physics_step"] = per_call
@@ -168,6 +196,10 @@ def _print(result: dict) -> None:
     print(f"  TorchRL env + transforms {result['torchrl_steps_per_s']:8.0f} steps/s (median)")
     print(f"  ratio TorchRL / raw      {result['torchrl_over_raw']:8.2f} "
           f"(+{result['torchrl_overhead_ms_per_step']:.2f} ms per step)")
+    if "ms_per_image_kept_renderer" in result:
+        print(f"  one wrist image: {result['ms_per_image_kept_renderer']:.2f} ms with the "
+              f"renderer kept, {result['ms_per_image_physics_render']:.2f} ms through "
+              f"physics.render")
     if "physics_us_per_control_step_one_call" in result:
         print(f"  physics per control step: "
               f"{result['physics_us_per_control_step_one_call_per_physics_step']:.0f} us as "

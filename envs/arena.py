@@ -5,11 +5,12 @@ from __future__ import annotations
 from dm_control import composer, mjcf
 
 
-# Rendering cost on a CPU (llvmpipe), one 84x84 wrist image of the peg scene
-# (benchmarks/env_speed.py measures it): ~55 ms with default visuals; 5.4 ms without shadows
-# and multisampling (NOTES.md); 2.3 ms with the primitives tessellated coarsely; 1.5 ms with
-# the table drawn as 4x4 grid cells instead of 40x40. ``reshil render`` raises the
-# tessellation back for pictures meant for people (``PICTURE_QUALITY``).
+# Rendering on a CPU (Mesa's llvmpipe): default visuals cost ~55 ms per 84x84 image
+# (NOTES.md). Without shadows and multisampling, with the primitives tessellated coarsely and
+# the table drawn as 4x4 grid cells instead of 40x40, one wrist image costs a few ms
+# (``benchmarks/env_speed.py --obs pixels`` times it); in probes that changed one setting at
+# a time, the tessellation and the table's grid were each worth about a third of it.
+# ``reshil render`` raises the tessellation back for pictures meant for people.
 FAST_QUALITY = dict(numslices=8, numstacks=4, numquads=1)
 PICTURE_QUALITY = dict(numslices=28, numstacks=16, numquads=4)  # MuJoCo's defaults
 

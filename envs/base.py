@@ -360,8 +360,8 @@ class CameraImage:
     """Renders one camera as a uint8 ``[H, W, 3]`` image, keeping its renderer.
 
     dm_control's ``MJCFCamera`` observable goes through ``physics.render``, which builds a
-    new ``Camera`` (and its scene) for every image: 17 ms per 84x84 image here, against 1.5
-    ms when the camera is kept (``benchmarks/env_speed.py``).
+    new ``Camera`` (and its scene) for every image: several times the cost of an image from a
+    kept camera (``benchmarks/env_speed.py --obs pixels`` times both).
     """
 
     def __init__(self, camera: mjcf.Element, height: int, width: int) -> None:
