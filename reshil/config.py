@@ -23,6 +23,14 @@ from typing import Any, Literal
 
 TRANSITIONS_PER_MINUTE = 420  # 7 Hz control: the paper counts its budgets in minutes
 PERSON_OPERATORS = ("keyboard", "spacemouse", "gamepad")  # a person at a device
+# SPEC section 5: 20 simulated minutes on peg-in-hole easy, 45 on every other task.
+PAPER_BUDGET_MINUTES = {"peg_in_hole_easy": 20.0}
+OTHER_TASKS_BUDGET_MINUTES = 45.0
+
+
+def paper_budget_minutes(task: str) -> float:
+    """The paper's training budget for ``task``, in simulated minutes."""
+    return PAPER_BUDGET_MINUTES.get(task, OTHER_TASKS_BUDGET_MINUTES)
 
 
 def _field(default: Any, doc: str) -> Any:
@@ -37,8 +45,8 @@ class TrainConfig:
     task: str = _field("peg_in_hole_easy", "task name (see `reshil tasks`)")
     seed: int = _field(0, "seeds networks, exploration, the operator and training episodes")
     budget_minutes: float = _field(
-        20.0, "budget in simulated minutes at 7 Hz (1 minute = 420 transitions); the paper "
-              "uses 20 for peg-in-hole easy and 45 for the other tasks")
+        0.0, "budget in simulated minutes at 7 Hz (1 minute = 420 transitions); 0 means the "
+             "paper's budget for the task: 20 for peg_in_hole_easy, 45 for the others")
     budget_transitions_override: int = _field(
         0, "budget in transitions; when > 0 it replaces budget_minutes")
     operator: Literal["sim", "none", "keyboard", "spacemouse", "gamepad"] = _field(
@@ -142,6 +150,8 @@ class TrainConfig:
     threads: int = _field(1, "torch threads (1: the env and the learner share the cores)")
 
     def __post_init__(self) -> None:
+        if self.budget_minutes == 0:  # frozen: resolve the task's budget once, here
+            object.__setattr__(self, "budget_minutes", paper_budget_minutes(self.task))
         positive = ("budget_minutes", "n_demos", "base_iterations_per_demo", "batch_size",
                     "policy_delay", "frames_per_batch", "buffer_capacity",
                     "eval_every_minutes", "eval_episodes", "threads", "residual_scale",

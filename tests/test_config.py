@@ -25,6 +25,20 @@ def test_budget_in_minutes_or_transitions():
     assert TrainConfig(budget_transitions_override=123).budget_transitions() == 123
 
 
+def test_the_default_budget_is_the_papers_for_the_task():
+    # SPEC section 5: 20 minutes on peg-in-hole easy, 45 on every other task.
+    assert TrainConfig().budget_minutes == 20.0
+    assert TrainConfig(task="peg_in_hole_easy").budget_transitions() == 8400
+    for task in ("peg_in_hole_hard", "vent_insertion", "cable_2cam", "cable_3cam"):
+        assert TrainConfig(task=task).budget_minutes == 45.0
+        assert TrainConfig(task=task).budget_transitions() == 45 * TRANSITIONS_PER_MINUTE
+    assert TrainConfig(task="peg_in_hole_hard", budget_minutes=10).budget_minutes == 10.0
+    saved = TrainConfig(task="peg_in_hole_hard").to_dict()
+    assert saved["budget_minutes"] == 45.0  # the run folder records the resolved budget
+    with pytest.raises(ValueError, match="budget_minutes must be > 0"):
+        TrainConfig(budget_minutes=-1)
+
+
 def test_overrides_are_typed():
     c = TrainConfig.from_overrides(["zero_init=false", "hidden_sizes=64,32", "seed=3",
                                     "lambda_bc=0", "operator=none"])
