@@ -1,5 +1,6 @@
 """Updates per second of the Res-HIL learner: ``TD3BCResidualLoss`` (its two critics
-evaluated with ``torch.vmap``, TorchRL's default, or in a plain loop, ``deactivate_vmap``)
+evaluated with ``torch.vmap``, TorchRL's default, or in a plain loop, ``deactivate_vmap``;
+Adam as torch's fused kernel, the ``fused_adam=true`` default, or the per-tensor loop)
 against a plain-PyTorch update of the same networks and the same math, measured in one
 run.
 
@@ -50,7 +51,7 @@ def make_batches(count: int, batch: int, observation_dim: int, action_dim: int) 
 
 class TorchRLLearner:
     def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...], *,
-                 deactivate_vmap: bool = False) -> None:
+                 deactivate_vmap: bool = False, fused_adam: bool = True) -> None:
         self.loss = TD3BCResidualLoss(
             make_residual_actor(observation_dim, action_dim, hidden=hidden),
             make_critic(observation_dim, action_dim, hidden=hidden), bounds=(-1.0, 1.0),
@@ -58,8 +59,9 @@ class TorchRLLearner:
             policy_noise=NOISE, noise_clip=NOISE_CLIP, deactivate_vmap=deactivate_vmap)
         self.actor_params = list(self.loss.actor_network_params.values(True, True))
         self.critic_params = list(self.loss.qvalue_network_params.values(True, True))
-        self.actor_opt = torch.optim.Adam(self.actor_params, lr=3e-4)
-        self.critic_opt = torch.optim.Adam(self.critic_params, lr=3e-4)
+        fused = fused_adam or None  # None: PyTorch's CPU default, the per-tensor loop
+        self.actor_opt = torch.optim.Adam(self.actor_params, lr=3e-4, fused=fused)
+        self.critic_opt = torch.optim.Adam(self.critic_params, lr=3e-4, fused=fused)
         self.updater = SoftUpdate(self.loss, tau=TAU)
 
     def update(self, batch: TensorDict, step: int) -> None:
@@ -92,8 +94,8 @@ class PlainLearner:
         self.critics = nn.ModuleList([mlp(observation_dim + action_dim, 1) for _ in range(2)])
         self.actor_target = copy.deepcopy(self.actor)
         self.critics_target = copy.deepcopy(self.critics)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
-        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=3e-4)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=3e-4, fused=True)
 
     def residual(self, actor, observation, base):
         return torch.tanh(actor(torch.cat([observation, base], -1)))
@@ -160,19 +162,25 @@ def main() -> None:
     torchrl = TorchRLLearner(args.observation_dim, args.action_dim, hidden)
     looped = TorchRLLearner(args.observation_dim, args.action_dim, hidden,
                             deactivate_vmap=True)
+    unfused = TorchRLLearner(args.observation_dim, args.action_dim, hidden, fused_adam=False)
     plain = PlainLearner(args.observation_dim, args.action_dim, hidden)
-    ours, loops, theirs, ratios, loop_ratios = [], [], [], [], []
+    ours, loops, singles, theirs = [], [], [], []
+    ratios, loop_ratios, fused_ratios = [], [], []
     for _ in range(args.repeats):  # interleaved: all see the same machine load
         ours.append(rate(torchrl, batches, args.iterations))
         loops.append(rate(looped, batches, args.iterations))
+        singles.append(rate(unfused, batches, args.iterations))
         theirs.append(rate(plain, batches, args.iterations))
         ratios.append(ours[-1] / theirs[-1])
         loop_ratios.append(loops[-1] / ours[-1])
+        fused_ratios.append(ours[-1] / singles[-1])
     result = {"torchrl_updates_per_s": statistics.median(ours),
               "torchrl_loop_updates_per_s": statistics.median(loops),
+              "torchrl_unfused_adam_updates_per_s": statistics.median(singles),
               "plain_updates_per_s": statistics.median(theirs),
               "torchrl_over_plain": statistics.median(ratios),
               "loop_over_vmap": statistics.median(loop_ratios),
+              "fused_over_unfused_adam": statistics.median(fused_ratios),
               "batch": args.batch, "hidden": list(hidden), "threads": args.threads,
               "iterations": args.iterations, "repeats": args.repeats}
     if args.json:
@@ -184,10 +192,13 @@ def main() -> None:
           f"{result['torchrl_updates_per_s']:7.0f} updates/s (median)")
     print(f"  TD3BCResidualLoss, critics in a loop  "
           f"{result['torchrl_loop_updates_per_s']:7.0f} updates/s (median)")
+    print(f"  TD3BCResidualLoss, per-tensor Adam    "
+          f"{result['torchrl_unfused_adam_updates_per_s']:7.0f} updates/s (median)")
     print(f"  plain PyTorch                         "
           f"{result['plain_updates_per_s']:7.0f} updates/s (median)")
     print(f"  vmapped / plain                       {result['torchrl_over_plain']:7.2f}")
     print(f"  loop / vmapped                        {result['loop_over_vmap']:7.2f}")
+    print(f"  fused / per-tensor Adam               {result['fused_over_unfused_adam']:7.2f}")
 
 
 if __name__ == "__main__":

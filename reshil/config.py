@@ -85,6 +85,9 @@ class TrainConfig:
     tau: float = _field(0.005, "Polyak coefficient of the target networks")
     actor_lr: float = _field(3e-4, "actor learning rate (Adam)")
     critic_lr: float = _field(3e-4, "critic learning rate (Adam)")
+    fused_adam: bool = _field(
+        True, "Adam as torch's fused kernel: the same update as the per-tensor loop (false), "
+              "rounded differently, and faster (benchmarks/update_speed.py)")
     batch_size: int = _field(64, "batch size of an update")
     demo_fraction: float = _field(0.5, "share of every batch drawn from the demo buffer")
     policy_delay: int = _field(2, "critic steps per actor step and target update")

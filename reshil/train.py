@@ -12,6 +12,8 @@ The run folder::
 
     RUN_DIR/config.json        the resolved config, with the recipe's name
     RUN_DIR/metrics.csv        one row per evaluation point (METRIC_COLUMNS)
+    RUN_DIR/timing.json        where the wall time went: collecting (stepping the env,
+                               shaping, storing), updating, evaluating, checkpointing
     RUN_DIR/success_rate.png, intervention_ratio.png   against simulated minutes
     RUN_DIR/policy.pt          the latest policy (base checkpoint path + residual actor)
     RUN_DIR/checkpoints/LATEST the name of the last complete checkpoint
@@ -101,8 +103,8 @@ class TD3Learner:
         self.config = config
         self.actor_params = list(loss.actor_network_params.values(True, True))
         self.critic_params = list(loss.qvalue_network_params.values(True, True))
-        self.actor_optimizer = torch.optim.Adam(self.actor_params, lr=config.actor_lr)
-        self.critic_optimizer = torch.optim.Adam(self.critic_params, lr=config.critic_lr)
+        self.actor_optimizer = _adam(self.actor_params, config.actor_lr, config)
+        self.critic_optimizer = _adam(self.critic_params, config.critic_lr, config)
         self.target_updater = SoftUpdate(loss, tau=config.tau)
         self.updates = 0
 
@@ -138,6 +140,11 @@ class TD3Learner:
         self.updates = state["updates"]
 
 
+def _adam(params: list, lr: float, config: TrainConfig) -> torch.optim.Adam:
+    # fused=False is PyTorch's CPU default, the per-tensor loop (foreach=None picks it).
+    return torch.optim.Adam(params, lr=lr, fused=config.fused_adam or None)
+
+
 def _step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params: list,
           clip: float | None) -> None:
     """One optimiser step on ``loss``, its gradient norm clipped to ``clip`` first."""
@@ -158,7 +165,7 @@ class SACLearner(TD3Learner):
 
     def __init__(self, loss, config: TrainConfig) -> None:
         super().__init__(loss, config)
-        self.alpha_optimizer = torch.optim.Adam([loss.log_alpha], lr=config.actor_lr)
+        self.alpha_optimizer = _adam([loss.log_alpha], config.actor_lr, config)
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         loss_qvalue, _ = self.loss.qvalue_v2_loss(batch)
@@ -312,6 +319,16 @@ class RunFolder:
                                  for name in METRIC_COLUMNS})
         os.replace(staging, self.metrics)
 
+    def write_timing(self, counters: Counters, wall_s: float) -> None:
+        """timing.json: the run's ``wall_s`` seconds so far, split by phase."""
+        phases = {name: round(getattr(counters, f"{name}_s"), 1)
+                  for name in ("collect", "update", "evaluate", "checkpoint")}
+        other = wall_s - sum(phases.values())
+        _atomic_write_text(self.path / "timing.json", json.dumps(
+            {"transitions": counters.transitions, "wall_s": round(wall_s, 1),
+             **{f"{name}_s": value for name, value in phases.items()},
+             "other_s": round(max(other, 0.0), 1)}, indent=2))
+
     def latest_checkpoint(self) -> pathlib.Path | None:
         pointer = self.checkpoints / "LATEST"
         if not pointer.is_file():
@@ -412,6 +429,12 @@ class Counters:
     window_human: int = 0
     wall_s: float = 0.0
     update_debt: float = 0.0  # fractional updates owed at a non-integer utd_ratio
+    # Wall seconds by phase (timing.json); collect_s is sync mode only (in async mode the
+    # actor process collects).
+    collect_s: float = 0.0
+    update_s: float = 0.0
+    evaluate_s: float = 0.0
+    checkpoint_s: float = 0.0
 
 
 def _mean_terms(terms: list[dict]) -> dict:
@@ -441,7 +464,9 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
 
     def evaluate_log_checkpoint() -> None:
         counters.wall_s = time.perf_counter() - started
+        clock = time.perf_counter()
         result = evaluate_actor(setup)
+        counters.evaluate_s += time.perf_counter() - clock
         row = {"transitions": counters.transitions,
                "simulated_minutes": counters.transitions / TRANSITIONS_PER_MINUTE,
                "wall_s": round(counters.wall_s, 1), "updates": setup.learner.updates,
@@ -460,7 +485,10 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
             for name, value in row.items():
                 if value is not None:
                     logger.log_scalar(name, value, step=counters.transitions)
+        clock = time.perf_counter()
         _checkpoint(setup, folder, counters)
+        counters.checkpoint_s += time.perf_counter() - clock
+        folder.write_timing(counters, time.perf_counter() - started)
         live["success"] = f"{row['success_rate']:.0%}"
 
     bar = tqdm(total=budget, initial=counters.transitions, unit="transition",
@@ -487,9 +515,11 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
             counters.update_debt += batch.shape[0] * config.utd_ratio
 
     def update() -> None:
+        clock = time.perf_counter()
         counters.update_debt -= 1
         sample = setup.buffers.sample(config.batch_size).to(setup.device)
         terms.append(setup.learner.update(sample))
+        counters.update_s += time.perf_counter() - clock
 
     if not rows:
         evaluate_log_checkpoint()  # the starting point: the base policy alone (zero init)
@@ -505,9 +535,11 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
                               env_device="cpu", storing_device="cpu",
                               # the policy is feed-forward: it needs no InitTracker
                               auto_register_policy_transforms=False)
+        clock = time.perf_counter()
         for batch in collector:
             # Collect, then shape and store both buffers.
             store(batch[: budget - counters.transitions])
+            counters.collect_s += time.perf_counter() - clock
             # Update at the update-to-data ratio once learning has started.
             if counters.update_debt >= 1:
                 while counters.update_debt >= 1:
@@ -518,6 +550,7 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
                 evaluate_log_checkpoint()
             if counters.transitions >= budget:
                 break
+            clock = time.perf_counter()
         collector.shutdown()
     # The run is over: what shaping still held back can no longer be penalised.
     held = setup.flush()
@@ -644,7 +677,7 @@ def _restore(setup: Setup, folder: RunFolder) -> tuple[Counters, list[dict]]:
     transitions held back for shaping are stored as they were, and collection restarts
     with a new episode."""
     state, checkpoint = folder.load_checkpoint()
-    counters = Counters(**state["counters"])
+    counters = Counters(**state["counters"])  # a checkpoint older than a field: its default
     setup.policy.load_state_dict(state["policy"])
     setup.learner.load_state_dict(state["learner"])
     setup.buffers.loads(checkpoint / "buffers")

@@ -47,6 +47,11 @@ def test_a_tiny_run_writes_the_run_folder(tiny, tmp_path, capsys):
     assert "| ACT-2 base |" in out.out and "| res_hil, 0.142857 min |" in out.out
     assert str(run_dir / "success_rate.png") in out.out
     assert any((run_dir / "logs").rglob("*.csv"))  # TorchRL's CSV logger
+    timing = json.loads((run_dir / "timing.json").read_text())
+    assert timing["transitions"] == 60
+    phases = [timing[f"{name}_s"] for name in ("collect", "update", "evaluate", "checkpoint")]
+    assert min(phases) >= 0 and timing["evaluate_s"] > 0 and timing["update_s"] > 0
+    assert sum(phases) + timing["other_s"] == pytest.approx(timing["wall_s"], abs=0.5)
 
     # The numpy evaluation path of `reshil eval` reproduces the loop's last evaluation: the
     # same fixed configurations, the same base + residual.
