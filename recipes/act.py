@@ -11,13 +11,14 @@ cached cell for the same task, seed and ``n_demos``.
 
 from __future__ import annotations
 
+import functools
+
 from reshil import base_policy, keys, tasks
 from reshil.config import TrainConfig
 from reshil.networks import make_residual_actor
 from reshil.train import Setup
-from reshil.transforms import ResidualActionTransform
 
-from .common import frozen_base, resolve_base
+from .common import evaluation_env, frozen_base, resolve_base
 
 DEFAULTS: dict = {"operator": "none"}
 PRESETS: dict[str, dict] = {"act_100": {"n_demos": 100}}
@@ -26,15 +27,14 @@ PRESETS: dict[str, dict] = {"act_100": {"n_demos": 100}}
 def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     base_path, _ = resolve_base(config, progress=progress)
     base = base_policy.load_checkpoint(base_path)
-    eval_env = tasks.make_env(config.task, seed=config.eval_seed)
-    eval_env.append_transform(ResidualActionTransform(frozen_base(base)))
+    eval_env = evaluation_env(config, functools.partial(frozen_base, base))
     observation_dim = eval_env.observation_spec[keys.OBSERVATION].shape[-1]
     # A zero residual: the evaluation executes a_base exactly.
     actor = make_residual_actor(observation_dim, 6, hidden=(1,), zero_init=True)
     return Setup(
         env=eval_env, policy=actor, actor=actor, eval_env=eval_env,
         eval_configs=tasks.evaluation_configs(eval_env, config.eval_episodes, config.eval_seed),
-        set_config=lambda c: tasks.set_next_config(eval_env, c),
+        set_configs=lambda configs: tasks.set_next_configs(eval_env, configs),
         learner=None, buffers=None, shaper=None, random_states={},
         policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
                      "base_demonstrations": int(base["demonstrations"])})

@@ -13,7 +13,7 @@ from tensordict import TensorDictBase
 from typing import Callable
 
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import Compose
+from torchrl.envs import Compose, TransformedEnv
 
 from reshil import base_policy, demos, keys, tasks
 from reshil.buffers import label_demonstrations
@@ -157,20 +157,33 @@ class CollectionEnv:
 @dataclasses.dataclass(frozen=True)
 class FrozenBase:
     """Picklable factory of a frozen ACT base read from ``checkpoint`` (one per env: each
-    keeps its own chunk state)."""
+    keeps its own chunk state, per sub-env for a batched env of ``num_envs``)."""
 
     checkpoint: pathlib.Path
 
-    def __call__(self) -> base_policy.FrozenACTPolicy:
-        return frozen_base(base_policy.load_checkpoint(self.checkpoint))
+    def __call__(self, num_envs: int = 1) -> base_policy.FrozenACTPolicy:
+        return frozen_base(base_policy.load_checkpoint(self.checkpoint), num_envs=num_envs)
 
 
-def envs(config: TrainConfig, make_base: Callable[[], TensorDictModuleBase]) -> dict:
+def evaluation_env(config: TrainConfig, make_base: Callable[..., TensorDictModuleBase]):
+    """The evaluation env, with its own base and no operator: ``eval_batch`` sub-envs side
+    by side (``tasks.make_batched_env``, one base over the batch, ``make_base(num_envs=B)``),
+    or one env when ``eval_batch`` is 1."""
+    batch = min(config.eval_batch, config.eval_episodes)
+    if batch == 1:
+        env = tasks.make_env(config.task, seed=config.eval_seed)
+    else:
+        env = TransformedEnv(tasks.make_batched_env(config.task, batch, seed=config.eval_seed))
+    env.append_transform(ResidualActionTransform(make_base(num_envs=batch)))
+    return env
+
+
+def envs(config: TrainConfig, make_base: Callable[..., TensorDictModuleBase]) -> dict:
     """The ``Setup`` fields about environments: the collection env (``CollectionEnv``; in
     async mode only its factory, the actor process makes it), the evaluation env (its own
     base, no operator), the fixed evaluation configurations, and the numpy generators a
     checkpoint saves (env, operator; in async mode they live in the actor process).
-    ``make_base`` must be picklable for async mode."""
+    ``make_base(num_envs=1)`` must be picklable for async mode."""
     factory = CollectionEnv(config, make_base)
     env, random_states = None, {}
     if not config.is_async():
@@ -178,18 +191,18 @@ def envs(config: TrainConfig, make_base: Callable[[], TensorDictModuleBase]) -> 
         random_states["env"] = tasks.composer_env_of(env).random_state
         if config.operator == "sim":
             random_states["operator"] = operator.random_state
-    eval_env = tasks.make_env(config.task, seed=config.eval_seed)
-    eval_env.append_transform(ResidualActionTransform(make_base()))
+    eval_env = evaluation_env(config, make_base)
     return {"env": env, "make_env": factory, "eval_env": eval_env,
             "random_states": random_states,
             "eval_configs": tasks.evaluation_configs(eval_env, config.eval_episodes,
                                                      config.eval_seed),
-            "set_config": lambda c: tasks.set_next_config(eval_env, c)}
+            "set_configs": lambda configs: tasks.set_next_configs(eval_env, configs)}
 
 
-def frozen_base(checkpoint: dict) -> base_policy.FrozenACTPolicy:
-    """A frozen copy of the base for one env (each env keeps its own chunk state)."""
-    return base_policy.FrozenACTPolicy(checkpoint, num_envs=1)
+def frozen_base(checkpoint: dict, num_envs: int = 1) -> base_policy.FrozenACTPolicy:
+    """A frozen copy of the base for one env, or for the ``num_envs`` sub-envs of a batched
+    env (each env keeps its own chunk state)."""
+    return base_policy.FrozenACTPolicy(checkpoint, num_envs=num_envs)
 
 
 def _bar(total: int, desc: str, unit: str, enabled: bool):

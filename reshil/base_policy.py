@@ -258,8 +258,8 @@ class ZeroBasePolicy(TensorDictModuleBase):
         0.0
     """
 
-    def __init__(self, action_dim: int) -> None:
-        super().__init__()
+    def __init__(self, action_dim: int, num_envs: int = 1) -> None:
+        super().__init__()  # stateless: any batch; num_envs only matches FrozenACTPolicy's
         self.action_dim = action_dim
         self.in_keys = [keys.OBSERVATION]
         self.out_keys = [keys.ACTION_BASE]

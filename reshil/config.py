@@ -147,6 +147,10 @@ class TrainConfig:
     eval_episodes: int = _field(50, "fixed evaluation configurations (the paper: 50)")
     eval_seed: int = _field(0, "fixes the evaluation configurations: the same for every "
                                "method and repetition")
+    eval_batch: int = _field(
+        10, "evaluation episodes run side by side, as sub-envs of one TorchRL SerialEnv, so "
+            "the base and the actor see them as one batch (about 2x faster than 1, one after "
+            "another; README: Speed)")
     logger: Literal["csv", "tensorboard", "wandb"] = _field(
         "csv", "TorchRL logger for scalars (metrics.csv is always written)")
     device: str = _field("auto", "learner device: auto (cuda when present), cpu or cuda")
@@ -157,7 +161,8 @@ class TrainConfig:
             object.__setattr__(self, "budget_minutes", paper_budget_minutes(self.task))
         positive = ("budget_minutes", "n_demos", "base_iterations_per_demo", "batch_size",
                     "policy_delay", "frames_per_batch", "buffer_capacity",
-                    "eval_every_minutes", "eval_episodes", "threads", "residual_scale",
+                    "eval_every_minutes", "eval_episodes", "eval_batch", "threads",
+                    "residual_scale",
                     "actor_lr", "critic_lr", "grad_clip_actor", "grad_clip_critic",
                     "n_step", "alpha_init", "weight_sync_every")
         for name in positive:

@@ -30,7 +30,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from dm_control import composer  # noqa: E402
 from torchrl.data import Categorical, Unbounded  # noqa: E402
-from torchrl.envs import CatTensors, Compose, DoubleToFloat, TransformedEnv  # noqa: E402
+from torchrl.envs import (CatTensors, Compose, DoubleToFloat, SerialEnv,  # noqa: E402
+                          TransformedEnv)
 from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.libs.dm_control import DMControlWrapper  # noqa: E402
 
@@ -158,13 +159,46 @@ def workspace(env: reshil_envs.Environment) -> tuple[np.ndarray, np.ndarray]:
 
 def evaluation_configs(env, n: int, seed: int) -> list:
     """The ``n`` fixed evaluation configurations of ``seed`` for a ``make_env`` env (the
-    same list ``evaluate`` and every training run use)."""
+    same list ``evaluate`` and every training run use). A ``make_batched_env`` env gives
+    the same list as one of its sub-envs: they all run the same task."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    if isinstance(base, SerialEnv):
+        if base.is_closed:
+            base.start()
+        env = base._envs[0]
     return reshil_envs.evaluation_configs(composer_env_of(env), n, seed)
 
 
 def set_next_config(env, config) -> None:
     """Pins the next reset of a ``make_env`` env to ``config``."""
     composer_env_of(env).task.set_next_initial_config(config)
+
+
+def make_batched_env(task: str, num_envs: int, *, seed: int = 0, **kwargs) -> SerialEnv:
+    """``num_envs`` ``make_env`` envs side by side in a TorchRL ``SerialEnv`` (batch size
+    ``[num_envs]``); sub-env ``i`` is seeded ``seed + i``. ``kwargs`` go to ``make_env``."""
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    return SerialEnv(num_envs, [lambda i=i: make_env(task, seed=seed + i, **kwargs)
+                                for i in range(num_envs)])
+
+
+def set_next_configs(env, configs: list) -> None:
+    """Pins the next reset of the first ``len(configs)`` sub-envs of a (transformed)
+    ``make_batched_env`` env to ``configs``, one each; an unbatched ``make_env`` env takes
+    a list of one."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    if not isinstance(base, SerialEnv):
+        if len(configs) != 1:
+            raise ValueError(f"an unbatched env takes one config, got {len(configs)}")
+        set_next_config(env, configs[0])
+        return
+    if len(configs) > base.num_workers:
+        raise ValueError(f"{len(configs)} configs for {base.num_workers} sub-envs")
+    if base.is_closed:
+        base.start()
+    for sub_env, config in zip(base._envs, configs):  # SerialEnv keeps its envs in _envs
+        set_next_config(sub_env, config)
 
 
 class SimulatedOperator:
@@ -497,5 +531,5 @@ def summarise(results: list, **context) -> dict:
 __all__ = ["ComposerEnv", "GymnasiumEnv", "INFO_KEYS", "OBSERVATION_KEY", "POLICY_NAMES",
            "SimulatedOperator", "check_task_name", "collect_demonstrations", "composer_env_of",
            "demonstration_configs", "evaluation_configs", "flatten_observation", "evaluate",
-           "load", "make_env", "make_policy", "observation_keys", "set_next_config",
-           "summarise", "task_names", "workspace"]
+           "load", "make_batched_env", "make_env", "make_policy", "observation_keys",
+           "set_next_config", "set_next_configs", "summarise", "task_names", "workspace"]

@@ -41,7 +41,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl.objectives import SoftUpdate
 
 from reshil import keys
@@ -197,9 +197,11 @@ class Setup:
       make_env: a picklable factory of the collection env (for the actor process).
       policy: the exploration policy the collector runs (writes ``action``: the residual).
       actor: the residual actor, evaluated without noise; ``policy`` shares its weights.
-      eval_env: an env with the residual transform and no operator.
-      eval_configs: the fixed evaluation configurations; ``set_config(config)`` pins the
-        next reset of ``eval_env`` to one of them.
+      eval_env: an env with the residual transform and no operator; batched (sub-envs
+        evaluated side by side) or not.
+      eval_configs: the fixed evaluation configurations; ``set_configs(configs)`` pins the
+        next reset of ``eval_env``'s first ``len(configs)`` sub-envs to them (a list of one
+        for an unbatched env).
       learner: the update (``TD3Learner``, ``SACLearner``); None for a frozen policy,
         which ``train`` only evaluates (the ``act`` recipe).
       buffers: the paired replay buffers, demo buffer already filled.
@@ -215,7 +217,7 @@ class Setup:
     actor: TensorDictModuleBase
     eval_env: EnvBase
     eval_configs: list
-    set_config: Callable[[object], None]
+    set_configs: Callable[[list], None]
     learner: TD3Learner | SACLearner | None
     buffers: PairedReplayBuffer | None
     shaper: InterventionRewardShaper | None
@@ -242,32 +244,87 @@ class Setup:
 def evaluate_actor(setup: Setup, *, residual: bool = True) -> dict:
     """Success rate, mean cycle time (successes, s at 7 Hz) and mean |a_res| of the actor
     without exploration noise and without the operator, on ``setup.eval_configs``.
-    ``residual=False`` evaluates the base policy alone (a zero residual)."""
-    env, device = setup.eval_env, setup.device
+    ``residual=False`` evaluates the base policy alone (a zero residual).
+
+    A batched ``eval_env`` (``eval_batch`` > 1) runs the configurations in waves of its
+    batch size, one per sub-env, stepping only the sub-envs whose episode is still going
+    (TorchRL's partial steps); an unbatched one runs them one after another."""
+    episodes = _batched_episodes if setup.eval_env.batch_size else _episodes
+    act = _evaluation_policy(setup, residual=residual)
+    successes, cycle_steps, residual_sum, residual_count = 0, [], 0.0, 0
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for success, steps, abs_residual_sum, residual_entries in episodes(setup, act):
+            if success:
+                successes += 1
+                cycle_steps.append(steps)
+            residual_sum += abs_residual_sum
+            residual_count += residual_entries
+    return {"success_rate": successes / len(setup.eval_configs),
+            "mean_cycle_time_s": (float(np.mean(cycle_steps)) / CONTROL_HZ
+                                  if cycle_steps else None),
+            "mean_abs_residual": residual_sum / max(residual_count, 1)}
+
+
+def _evaluation_policy(setup: Setup, *, residual: bool = True) -> Callable:
+    """The actor as the evaluation env's policy: its residual is the env's ``action``
+    (zeroed with ``residual=False``)."""
 
     def act(td: TensorDictBase) -> TensorDictBase:
-        out = setup.actor(td.to(device)).to("cpu")
+        out = setup.actor(td.to(setup.device)).to("cpu")
         if not residual:
             out.set(keys.ACTION_RESIDUAL, torch.zeros_like(out.get(keys.ACTION_RESIDUAL)))
         out.set(keys.ACTION, out.get(keys.ACTION_RESIDUAL))
         return out
 
-    successes, cycle_steps, residual_sum, residual_count = 0, [], 0.0, 0
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for config in setup.eval_configs:
-            setup.set_config(config)
-            rollout = env.rollout(max_steps=100_000, policy=act, auto_reset=True,
-                                  break_when_any_done=True)
-            if bool(rollout[-1]["next", "success"]):
-                successes += 1
-                cycle_steps.append(rollout.shape[0])
-            residuals = rollout.get(keys.ACTION_RESIDUAL)
-            residual_sum += float(residuals.abs().sum())
-            residual_count += residuals.numel()
-    return {"success_rate": successes / len(setup.eval_configs),
-            "mean_cycle_time_s": (float(np.mean(cycle_steps)) / CONTROL_HZ
-                                  if cycle_steps else None),
-            "mean_abs_residual": residual_sum / max(residual_count, 1)}
+    return act
+
+
+def _episodes(setup: Setup, act: Callable):
+    """(success, steps, sum of |a_res|, entries of a_res) of each evaluation episode, one
+    after another."""
+    for config in setup.eval_configs:
+        setup.set_configs([config])
+        rollout = setup.eval_env.rollout(max_steps=100_000, policy=act, auto_reset=True,
+                                         break_when_any_done=True)
+        residuals = rollout.get(keys.ACTION_RESIDUAL)
+        yield (bool(rollout[-1]["next", "success"]), rollout.shape[0],
+               float(residuals.abs().sum()), residuals.numel())
+
+
+def _batched_episodes(setup: Setup, act: Callable, max_steps: int = 100_000):
+    """(success, steps, sum of |a_res|, entries of a_res) of each evaluation episode, a
+    wave of episodes side by side: one per sub-env, a finished one no longer stepped (its
+    ``_step`` is False)."""
+    env = setup.eval_env
+    size = env.batch_size[0]
+    configs = setup.eval_configs
+    for start in range(0, len(configs), size):
+        wave = configs[start:start + size]
+        setup.set_configs(wave)
+        active = torch.arange(size) < len(wave)  # a short last wave leaves sub-envs idle
+        steps = torch.zeros(size, dtype=torch.long)
+        success = torch.zeros(size, dtype=torch.bool)
+        abs_residual = torch.zeros(size, dtype=torch.float64)
+        td = env.reset()
+        for _ in range(max_steps):
+            td = act(td)
+            td.set("_step", active.clone())
+            td = env.step(td)
+            abs_residual += torch.where(  # summed per step, as the rollout's sum does
+                active, td.get(keys.ACTION_RESIDUAL).abs().sum(-1).double(), 0.0)
+            steps += active.long()
+            done = td.get(("next", keys.DONE)).reshape(-1) & active
+            success |= td.get(("next", "success")).reshape(-1) & done
+            active &= ~done
+            if not active.any():
+                break
+            td = step_mdp(td)
+        else:
+            raise RuntimeError(f"evaluation episodes still running after {max_steps} steps")
+        width = td.get(keys.ACTION_RESIDUAL).shape[-1]
+        for row in range(len(wave)):
+            yield (bool(success[row]), int(steps[row]), float(abs_residual[row]),
+                   int(steps[row]) * width)
 
 
 # ---------------------------------------------------------------------------- run folder

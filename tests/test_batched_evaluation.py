@@ -1,0 +1,87 @@
+"""The batched evaluation (``eval_batch`` sub-envs side by side) gives what the sequential
+one gives, episode for episode."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+
+import reshil_envs
+import reshil_recipes
+from reshil import keys, tasks, train
+from reshil.config import TrainConfig
+
+TASK = "peg_in_hole_easy"
+
+
+def _target_slice() -> slice:
+    env = reshil_envs.load(TASK, seed=0)
+    specs = env.observation_spec()
+    start = 0
+    for key in tasks.observation_keys(env):
+        size = int(np.prod(specs[key].shape))
+        if key == "target_pos":
+            return slice(start, start + size)
+        start += size
+    raise AssertionError("no target_pos observation")
+
+
+def _homing_actor() -> TensorDictModule:
+    """Drives the TCP at the hole: a_res = clip(20 * target_pos) in x, y, z, 0 in rotation.
+    Only exactly rounded operations (slice, multiply, clamp, concatenate), so a row gives
+    bitwise the same action alone as in a batch: the two evaluations must agree exactly."""
+    target = _target_slice()
+
+    def act(observation: torch.Tensor) -> torch.Tensor:
+        move = (20.0 * observation[..., target]).clamp(-1.0, 1.0)
+        return torch.cat([move, torch.zeros_like(move)], dim=-1)
+
+    return TensorDictModule(act, in_keys=[keys.OBSERVATION], out_keys=[keys.ACTION_RESIDUAL])
+
+
+def _setup(tiny, batch: int) -> train.Setup:
+    # hil_serl has a zero base (stateless, no matrix products), so with the homing actor
+    # every executed action is computed the same way in both evaluations.
+    module, defaults = reshil_recipes.resolve("hil_serl")
+    config = TrainConfig.from_overrides([*tiny, "eval_episodes=5", f"eval_batch={batch}"],
+                                        defaults)
+    setup = module.build(config, progress=False)
+    setup.actor = _homing_actor()
+    return setup
+
+
+def test_batched_evaluation_matches_the_sequential_one(tiny):
+    sequential, batched = _setup(tiny, 1), _setup(tiny, 2)
+    assert sequential.eval_env.batch_size == torch.Size([])
+    assert batched.eval_env.batch_size == torch.Size([2])  # waves of 2, 2 and 1 episodes
+    assert [c.tcp_offset for c in batched.eval_configs] == \
+        [c.tcp_offset for c in sequential.eval_configs]
+    one_by_one = list(train._episodes(sequential, train._evaluation_policy(sequential)))
+    side_by_side = list(train._batched_episodes(batched, train._evaluation_policy(batched)))
+    assert len(one_by_one) == len(side_by_side) == 5
+    for (s1, n1, r1, c1), (s2, n2, r2, c2) in zip(one_by_one, side_by_side):
+        assert (s1, n1, c1) == (s2, n2, c2)
+        assert r1 == pytest.approx(r2, rel=1e-6)
+    # The episodes are not all alike: the check above compares different lengths.
+    assert len({steps for _, steps, _, _ in one_by_one}) > 1
+    summary = train.evaluate_actor(batched)
+    assert summary == pytest.approx(train.evaluate_actor(sequential), rel=1e-6)
+
+
+def test_configs_are_pinned_per_sub_env():
+    env = tasks.make_batched_env(TASK, 2, seed=0)
+    configs = tasks.evaluation_configs(env, 3, seed=0)
+    assert [c.tcp_offset for c in configs] == \
+        [c.tcp_offset for c in tasks.evaluation_configs(tasks.make_env(TASK, seed=0), 3, 0)]
+    tasks.set_next_configs(env, configs[1:])
+    env.reset()
+    for sub_env, config in zip(env._envs, configs[1:]):
+        assert tasks.composer_env_of(sub_env).task.initial_config == config
+    with pytest.raises(ValueError, match="3 configs for 2 sub-envs"):
+        tasks.set_next_configs(env, configs)
+    with pytest.raises(ValueError, match="an unbatched env takes one config"):
+        tasks.set_next_configs(tasks.make_env(TASK, seed=0), configs[:2])
+    with pytest.raises(ValueError, match="num_envs must be >= 1"):
+        tasks.make_batched_env(TASK, 0)
