@@ -87,7 +87,7 @@ class TrainConfig:
     critic_lr: float = _field(3e-4, "critic learning rate (Adam)")
     fused_adam: bool = _field(
         True, "Adam as torch's fused kernel: the same update as the per-tensor loop (false), "
-              "rounded differently, and faster (benchmarks/update_speed.py)")
+              "rounded differently, and 1.12x the updates/s (benchmarks/update_speed.py)")
     batch_size: int = _field(64, "batch size of an update")
     demo_fraction: float = _field(0.5, "share of every batch drawn from the demo buffer")
     policy_delay: int = _field(2, "critic steps per actor step and target update")
@@ -149,8 +149,8 @@ class TrainConfig:
                                "method and repetition")
     eval_batch: int = _field(
         10, "evaluation episodes run side by side, as sub-envs of one TorchRL SerialEnv, so "
-            "the base and the actor see them as one batch (about 2x faster than 1, one after "
-            "another; README: Speed)")
+            "the base and the actor see them as one batch (1.57x faster than 1, one after "
+            "another, on the ACT-20 base's evaluation; README: Speed)")
     logger: Literal["csv", "tensorboard", "wandb"] = _field(
         "csv", "TorchRL logger for scalars (metrics.csv is always written)")
     device: str = _field("auto", "learner device: auto (cuda when present), cpu or cuda")
