@@ -161,12 +161,20 @@ def evaluation_configs(env, n: int, seed: int) -> list:
     """The ``n`` fixed evaluation configurations of ``seed`` for a ``make_env`` env (the
     same list ``evaluate`` and every training run use). A ``make_batched_env`` env gives
     the same list as one of its sub-envs: they all run the same task."""
+    sub_envs = _sub_envs(env)
+    return reshil_envs.evaluation_configs(
+        composer_env_of(sub_envs[0] if sub_envs else env), n, seed)
+
+
+def _sub_envs(env) -> list | None:
+    """The sub-envs of a (transformed) ``make_batched_env`` env, started; None for an
+    unbatched env."""
     base = env.base_env if isinstance(env, TransformedEnv) else env
-    if isinstance(base, SerialEnv):
-        if base.is_closed:
-            base.start()
-        env = base._envs[0]
-    return reshil_envs.evaluation_configs(composer_env_of(env), n, seed)
+    if not isinstance(base, SerialEnv):
+        return None
+    if base.is_closed:
+        base.start()
+    return base._envs  # SerialEnv keeps its envs in _envs
 
 
 def set_next_config(env, config) -> None:
@@ -187,17 +195,15 @@ def set_next_configs(env, configs: list) -> None:
     """Pins the next reset of the first ``len(configs)`` sub-envs of a (transformed)
     ``make_batched_env`` env to ``configs``, one each; an unbatched ``make_env`` env takes
     a list of one."""
-    base = env.base_env if isinstance(env, TransformedEnv) else env
-    if not isinstance(base, SerialEnv):
+    sub_envs = _sub_envs(env)
+    if sub_envs is None:
         if len(configs) != 1:
             raise ValueError(f"an unbatched env takes one config, got {len(configs)}")
         set_next_config(env, configs[0])
         return
-    if len(configs) > base.num_workers:
-        raise ValueError(f"{len(configs)} configs for {base.num_workers} sub-envs")
-    if base.is_closed:
-        base.start()
-    for sub_env, config in zip(base._envs, configs):  # SerialEnv keeps its envs in _envs
+    if len(configs) > len(sub_envs):
+        raise ValueError(f"{len(configs)} configs for {len(sub_envs)} sub-envs")
+    for sub_env, config in zip(sub_envs, configs):
         set_next_config(sub_env, config)
 
 
