@@ -16,7 +16,14 @@ DEMONSTRATION_STREAM = 0xD3E0
 
 
 class Operator(Protocol):
-    """Sees the observation and the proposed action; returns the human action or None."""
+    """Sees the observation and the proposed action; returns the human action or None.
+
+    ``reason``, while in control, says why it took over (the simulated operator names the
+    danger: "misaligned", "force", "stalled", ...); an operator that cannot say leaves it
+    empty.
+    """
+
+    reason: str
 
     def reset(self) -> None: ...
 
@@ -52,6 +59,7 @@ class EpisodeResult:
     human_steps: int
     failure: FailureReason
     episode_return: float
+    takeovers: tuple[str, ...] = ()  # why the operator took control, once per takeover
 
     @property
     def cycle_time_s(self) -> float:
@@ -77,15 +85,19 @@ def run_episode(
     for agent in (policy, operator):
         if hasattr(agent, "reset"):
             agent.reset()
-    human_steps, episode_return = 0, 0.0
+    human_steps, episode_return, takeovers, in_control = 0, 0.0, [], False
     while not timestep.last():
         action = np.asarray(policy(timestep.observation), dtype=np.float64)
         if operator is not None:
             human = operator(timestep.observation, action)
-            if human is not None:
+            if human is not None and not in_control:
+                takeovers.append(getattr(operator, "reason", "") or "unspecified")
+            in_control = human is not None
+            if in_control:
                 action, human_steps = human, human_steps + 1
         timestep = env.step(action)
         episode_return += float(timestep.reward)
     task = env.task
     return EpisodeResult(success=bool(task.success), steps=task.steps, human_steps=human_steps,
-                         failure=task.failure, episode_return=episode_return)
+                         failure=task.failure, episode_return=episode_return,
+                         takeovers=tuple(takeovers))

@@ -62,6 +62,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         ("intervention ratio", f"{summary['intervention_ratio']:.3f}"),
         ("failures", ", ".join(f"{k}: {v}" for k, v in summary["failures"].items()) or "-"),
     ]
+    if args.operator:
+        reasons = ", ".join(f"{k}: {v}" for k, v in summary["takeovers"].items())
+        rows.append(("episodes taken over", f"{summary['episodes_taken_over']}"
+                                             + (f" (takeovers: {reasons})" if reasons else "")))
     width = max(len(name) for name, _ in rows)
     for name, value in rows:
         print(f"{name:<{width}}  {value}")
@@ -292,7 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
     eval_parser.add_argument("--json", action="store_true",
                              help="print one JSON object: episodes, success_rate, "
                                   "mean_cycle_time_s, intervention_ratio, mean_return, "
-                                  "failures")
+                                  "failures, episodes_taken_over, takeovers (by the "
+                                  "operator's reason)")
     eval_parser.add_argument("--quiet", action="store_true", help="no progress bar")
     eval_parser.set_defaults(func=_cmd_eval)
 

@@ -406,7 +406,9 @@ def evaluate(
 
     Returns a dict with ``episodes``, ``success_rate``, ``mean_cycle_time_s`` (over
     successful episodes; None if there is none), ``intervention_ratio`` (human steps over
-    all steps), ``mean_return`` and the count of each failure reason.
+    all steps), ``mean_return``, the count of each failure reason, and, with an operator,
+    ``episodes_taken_over`` (episodes with at least one takeover) and ``takeovers`` (the
+    count of takeovers by the reason the operator gave).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -522,6 +524,7 @@ def summarise(results: list, **context) -> dict:
     successes = [r for r in results if r.success]
     steps = sum(r.steps for r in results)
     failures = collections.Counter(r.failure.name.lower() for r in results if not r.success)
+    takeovers = collections.Counter(reason for r in results for reason in r.takeovers)
     return {
         **context,
         "episodes": len(results),
@@ -531,6 +534,8 @@ def summarise(results: list, **context) -> dict:
         "intervention_ratio": sum(r.human_steps for r in results) / steps,
         "mean_return": float(np.mean([r.episode_return for r in results])),
         "failures": dict(sorted(failures.items())),
+        "episodes_taken_over": sum(bool(r.takeovers) for r in results),
+        "takeovers": dict(sorted(takeovers.items())),
     }
 
 

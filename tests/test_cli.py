@@ -37,7 +37,11 @@ def test_eval_with_operator_counts_interventions(capsys):
     code, out, _ = _run(capsys, "eval", "--task", "peg_in_hole_easy", "--policy", "zero",
                         "--operator", "sim", "--episodes", "2", "--json", "--quiet")
     assert code == 0
-    assert 0.0 < json.loads(out)["intervention_ratio"] < 1.0
+    summary = json.loads(out)
+    assert 0.0 < summary["intervention_ratio"] < 1.0
+    # standing still, the policy makes no progress: the operator steps in for that
+    assert summary["episodes_taken_over"] == 2
+    assert set(summary["takeovers"]) == {"stalled"} and summary["takeovers"]["stalled"] >= 2
 
 
 def test_eval_table_output(capsys):

@@ -103,6 +103,49 @@ def test_operator_finishes_an_insertion_it_started():
     assert all(controlled)
 
 
+class _ScheduledOperator:
+    """In control on the given steps, with the given reason for each takeover."""
+
+    def __init__(self, schedule: dict[int, str]):
+        self._schedule, self.reason, self._step = schedule, "", 0
+
+    def reset(self):
+        self._step = 0
+
+    def __call__(self, observation, proposed_action):
+        self.reason = self._schedule.get(self._step, "")
+        self._step += 1
+        return np.zeros(6) if self.reason else None
+
+
+def test_an_episode_records_each_takeover_once_with_its_reason():
+    env = reshil_envs.load("peg_in_hole_easy", seed=0)
+    # in control on steps 2-4 (one takeover) and 6 and 8 (two more); the zero policy and
+    # the zero human action keep the episode running past step 8.
+    operator = _ScheduledOperator({2: "force", 3: "force", 4: "force", 6: "stalled",
+                                   8: "misaligned"})
+    result = reshil_envs.run_episode(env, lambda observation: np.zeros(6), operator=operator)
+    assert result.steps > 8
+    assert result.takeovers == ("force", "stalled", "misaligned")
+    assert result.human_steps == 5
+
+
+def test_the_summary_counts_takeovers_by_reason():
+    from reshil.tasks import summarise
+    from reshil_envs.base import FailureReason
+
+    def episode(takeovers):
+        return reshil_envs.EpisodeResult(success=True, steps=10, human_steps=len(takeovers),
+                                         failure=FailureReason.NONE, episode_return=10.0,
+                                         takeovers=takeovers)
+
+    summary = summarise([episode(("misaligned",)), episode(()),
+                         episode(("misaligned", "force"))])
+    assert summary["episodes_taken_over"] == 2
+    assert summary["takeovers"] == {"force": 1, "misaligned": 2}
+    assert summary["intervention_ratio"] == 3 / 30
+
+
 def test_human_actions_stay_in_the_action_box():
     env = reshil_envs.load("peg_in_hole_hard", seed=2)
     operator = SimulatedOperator(env, OperatorSettings(action_noise=0.5), seed=2)
