@@ -4,6 +4,7 @@ mean over seeds, for each registered task.
 
     python benchmarks/base_policy.py --out runs/base_policy            # 3 seeds, all tasks
     python benchmarks/base_policy.py --tasks peg_in_hole_easy --seeds 0 --iterations-per-demo 25
+    python benchmarks/base_policy.py --tasks cable_3cam --demos 20 --threads 1   # one row
 
 Pretraining runs 100 iterations per demonstration by default (2000 for ACT-20, 10,000 for
 ACT-100): the same number of passes over the data.
@@ -70,11 +71,14 @@ def main() -> None:
                         help="pretraining iterations per demonstration (default: %(default)s)")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation configurations")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--demos", type=int, nargs="+", choices=(20, 100), default=[20, 100],
+                        help="which rows: ACT-20, ACT-100 or both (default: both)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     out = pathlib.Path(args.out)
     rows = {}
-    for label, n_demos in (("ACT (20 demos)", 20), ("ACT (100 demos)", 100)):
+    for n_demos in sorted(set(args.demos)):
+        label = f"ACT ({n_demos} demos)"
         for task in args.tasks:
             iterations = base_policy.scaled_iterations(n_demos, args.iterations_per_demo)
             results = [run_one(task, n_demos, seed, out, iterations, args.episodes)
