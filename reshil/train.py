@@ -65,7 +65,7 @@ STORED_KEYS = [
 METRIC_COLUMNS = [
     "transitions", "simulated_minutes", "wall_s", "updates", "episodes",
     "success_rate", "mean_cycle_time_s", "intervention_ratio", "intervention_ratio_window",
-    "mean_abs_residual", "loss_qvalue", "loss_actor", "loss_actor_rl",
+    "episodes_window", "taken_over_window", "mean_abs_residual", "loss_qvalue", "loss_actor", "loss_actor_rl",
     "loss_actor_residual", "loss_actor_bc", "loss_alpha", "alpha",
 ]
 LOSS_TERMS = ("loss_qvalue", "loss_actor", "loss_actor_rl", "loss_actor_residual",
@@ -484,6 +484,11 @@ class Counters:
     next_eval: int = 0
     window_transitions: int = 0
     window_human: int = 0
+    # Episodes that ended in this window, those of them the operator took over at least
+    # once, and whether the running episode has been taken over so far.
+    window_episodes: int = 0
+    window_taken_over: int = 0
+    episode_taken_over: bool = False
     wall_s: float = 0.0
     update_debt: float = 0.0  # fractional updates owed at a non-integer utd_ratio
     # Wall seconds by phase (timing.json); collect_s is sync mode only (in async mode the
@@ -492,6 +497,18 @@ class Counters:
     update_s: float = 0.0
     evaluate_s: float = 0.0
     checkpoint_s: float = 0.0
+
+
+def count_takeovers(counters: Counters, intervention: torch.Tensor,
+                    done: torch.Tensor) -> None:
+    """Counts the episodes that end in a batch of consecutive transitions, and those the
+    operator took control of at least once; an episode may span batches."""
+    for human, ends in zip(intervention.reshape(-1).tolist(), done.reshape(-1).tolist()):
+        counters.episode_taken_over |= human
+        if ends:
+            counters.window_episodes += 1
+            counters.window_taken_over += counters.episode_taken_over
+            counters.episode_taken_over = False
 
 
 def _mean_terms(terms: list[dict]) -> dict:
@@ -531,10 +548,14 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
                "intervention_ratio": counters.human_transitions / max(counters.transitions, 1),
                "intervention_ratio_window": (counters.window_human
                                              / max(counters.window_transitions, 1)),
+               "episodes_window": counters.window_episodes,
+               "taken_over_window": (counters.window_taken_over / counters.window_episodes
+                                     if counters.window_episodes else None),
                **_mean_terms(terms)}
         rows.append(row)
         terms.clear()
         counters.window_transitions = counters.window_human = 0
+        counters.window_episodes = counters.window_taken_over = 0
         counters.next_eval = counters.transitions + eval_every
         folder.write_metrics(rows)
         folder.plot(rows, title=f"{recipe} ({config.task}, seed {config.seed})")
@@ -560,6 +581,7 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
         counters.window_transitions += batch.shape[0]
         counters.window_human += human
         counters.episodes += int(batch["next", keys.DONE].sum())
+        count_takeovers(counters, batch["next", keys.INTERVENTION], batch["next", keys.DONE])
         bar.update(batch.shape[0])
         bar.set_postfix(success=live["success"], interventions=(
             f"{counters.window_human / max(counters.window_transitions, 1):.2f}"),
@@ -735,6 +757,7 @@ def _restore(setup: Setup, folder: RunFolder) -> tuple[Counters, list[dict]]:
     with a new episode."""
     state, checkpoint = folder.load_checkpoint()
     counters = Counters(**state["counters"])  # a checkpoint older than a field: its default
+    counters.episode_taken_over = False  # the running episode was cut; a new one starts
     setup.policy.load_state_dict(state["policy"])
     setup.learner.load_state_dict(state["learner"])
     setup.buffers.loads(checkpoint / "buffers")

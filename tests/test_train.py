@@ -4,7 +4,9 @@ determinism, ``reshil train`` and ``reshil eval --policy run:DIR``."""
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
+import pathlib
 
 import pytest
 import torch
@@ -14,6 +16,12 @@ from reshil import base_policy, cli, demos, train
 from reshil.config import TrainConfig
 
 from conftest import TINY_ACT
+
+_spec = importlib.util.spec_from_file_location(
+    "takeovers", pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "takeovers.py")
+takeovers = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(takeovers)
+
 
 def _train(capsys, *argv):
     code = cli.main(["train", *argv, "--quiet"])
@@ -40,6 +48,15 @@ def test_a_tiny_run_writes_the_run_folder(tiny, tmp_path, capsys):
     # 3 held back by the shaping), so batches 2..6 give 50 updates
     assert int(rows[-1]["updates"]) == 50
     assert rows[-1]["loss_qvalue"] != "" and rows[0]["loss_qvalue"] == ""
+    # every episode is counted in the window it ends in
+    assert sum(int(r["episodes_window"]) for r in rows) == int(rows[-1]["episodes"])
+    # benchmarks/takeovers.py, from the checkpoint's buffer, agrees with the first window
+    first = takeovers.windows(run_dir, 30 / 420)[0]
+    assert first["ratio"] == pytest.approx(float(rows[1]["intervention_ratio_window"]))
+    assert first["episodes"] == int(rows[1]["episodes_window"])
+    taken = rows[1]["taken_over_window"]
+    assert (first["taken_over"] / first["episodes"] if first["episodes"] else "") == (
+        float(taken) if taken else "")
     for name in ("success_rate.png", "intervention_ratio.png", "policy.pt"):
         assert (run_dir / name).is_file()
     assert (run_dir / "success_rate.png").read_bytes()[:4] == b"\x89PNG"
@@ -198,3 +215,15 @@ def test_the_other_tasks_train_end_to_end(task, tiny, tmp_path, capsys):
                      "--seed", "0", "--json", "--quiet"])
     assert code == 0
     assert json.loads(capsys.readouterr().out)["success_rate"] == float(rows[-1]["success_rate"])
+
+
+def test_takeovers_are_counted_once_per_episode_across_batches():
+    counters = train.Counters()
+    flag = lambda *values: torch.tensor(values, dtype=torch.bool).unsqueeze(-1)  # noqa: E731
+    # episode 1: a human step, ends in batch 1; episode 2: no human step; episode 3: its
+    # human steps in batch 2, its end in batch 3; episode 4 still running.
+    train.count_takeovers(counters, flag(0, 1, 1, 0, 0, 0), flag(0, 0, 0, 1, 0, 1))
+    train.count_takeovers(counters, flag(0, 1, 1), flag(0, 0, 0))
+    train.count_takeovers(counters, flag(0, 0, 1), flag(1, 0, 0))
+    assert (counters.window_episodes, counters.window_taken_over) == (3, 2)
+    assert counters.episode_taken_over  # episode 4 has had a human step
