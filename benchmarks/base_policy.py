@@ -25,8 +25,12 @@ import torch
 from reshil import base_policy, demos, tasks
 from reshil_recipes.common import cache_cell
 
-PAPER = {"ACT (20 demos)": {"peg_in_hole_easy": 36, "peg_in_hole_hard": 28},
-         "ACT (100 demos)": {"peg_in_hole_easy": 84, "peg_in_hole_hard": 60}}
+PAPER = {  # the paper's Table II (final success, %)
+    "ACT (20 demos)": {"peg_in_hole_easy": 36, "peg_in_hole_hard": 28, "vent_insertion": 44,
+                       "cable_2cam": 46, "cable_3cam": 70},
+    "ACT (100 demos)": {"peg_in_hole_easy": 84, "peg_in_hole_hard": 60, "vent_insertion": 80,
+                        "cable_2cam": 80, "cable_3cam": 92},
+}
 
 
 def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: int,
