@@ -4,7 +4,8 @@ the socket at the end (off its axis, and depth: negative is above the entrance) 
 peak contact force. It locates the cable tasks' failures for calibration (README, "The
 other tasks").
 
-    python benchmarks/cable_failures.py --policy base:runs/base_policy/cable_2cam/20demos-seed0/act.pt
+    python benchmarks/cable_failures.py \
+        --policy base:runs/base_policy/cable_2cam/20demos-seed0/act.pt
     python benchmarks/cable_failures.py --task cable_3cam --policy expert --episodes 10
 """
 

@@ -18,12 +18,11 @@ DEMONSTRATION_STREAM = 0xD3E0
 class Operator(Protocol):
     """Sees the observation and the proposed action; returns the human action or None.
 
-    ``reason``, while in control, says why it took over (the simulated operator names the
-    danger: "misaligned", "force", "stalled", ...); an operator that cannot say leaves it
-    empty.
+    An operator may say why it took over in a ``reason`` attribute while in control (the
+    simulated operator names the danger: "misaligned", "force", "stalled", ...);
+    ``run_episode`` records it once per takeover, as "unspecified" where there is none (a
+    person's device operator).
     """
-
-    reason: str
 
     def reset(self) -> None: ...
 

@@ -406,9 +406,9 @@ def evaluate(
 
     Returns a dict with ``episodes``, ``success_rate``, ``mean_cycle_time_s`` (over
     successful episodes; None if there is none), ``intervention_ratio`` (human steps over
-    all steps), ``mean_return``, the count of each failure reason, and, with an operator,
-    ``episodes_taken_over`` (episodes with at least one takeover) and ``takeovers`` (the
-    count of takeovers by the reason the operator gave).
+    all steps), ``mean_return``, the count of each failure reason, ``episodes_taken_over``
+    (episodes with at least one takeover) and ``takeovers`` (the count of takeovers by the
+    reason the operator gave); without an operator the last two are 0 and empty.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
