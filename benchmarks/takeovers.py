@@ -19,8 +19,7 @@ import pathlib
 from tensordict import TensorDict
 
 from reshil import keys, train
-
-TRANSITIONS_PER_MINUTE = 420  # 7 Hz
+from reshil.config import TRANSITIONS_PER_MINUTE
 
 
 def windows(run_dir: pathlib.Path, window_minutes: float) -> list[dict]:
