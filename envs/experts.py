@@ -216,6 +216,14 @@ class CableExpert:
         self.aim_offset_m = np.zeros(3)
         self._heading_for_socket = False
 
+    def tip_from_aim(self) -> np.ndarray:
+        """The plug's tip relative to where the expert believes the socket's entrance is
+        (the true one shifted by ``aim_offset_m``), in the entrance frame."""
+        task, physics = self._env.task, self._env.physics
+        entrance, entrance_rot = task.goal_pose(physics)
+        entrance = entrance + entrance_rot @ self.aim_offset_m
+        return entrance_rot.T @ (task.tool_point(physics) - entrance)
+
     def __call__(self, observation=None) -> np.ndarray:
         task, physics, s = self._env.task, self._env.physics, self.settings
         tcp_pos, tcp_rot = task.tcp_pose(physics)
@@ -238,17 +246,9 @@ class CableExpert:
         else:
             entrance, entrance_rot = task.goal_pose(physics)
             entrance = entrance + entrance_rot @ self.aim_offset_m
-            local = entrance_rot.T @ (tip - entrance) - self.aim_offset_m
-            lateral = float(np.hypot(local[0], local[1]))
             angle = float(np.linalg.norm(geometry.matrix_to_rotvec(target_rot @ tcp_rot.T)))
-            aligned = lateral < s.lateral_tol_m and angle < s.angle_tol_rad
-            if local[2] > -0.001 and not (aligned or lateral < 2 * s.lateral_tol_m):
-                depth = -s.hover_m  # on the rim: back out
-            elif aligned or (local[2] > -s.hover_m - 0.002 and lateral < 2 * s.lateral_tol_m):
-                depth = task.settings.success_depth_m + s.insert_overshoot_m
-                speed = s.insert_speed
-            else:
-                depth = -max(s.hover_m, -local[2])
+            depth, speed = socket_approach(self.tip_from_aim(), angle, s,
+                                           task.settings.success_depth_m)
             target_tip = entrance + entrance_rot @ np.array([0.0, 0.0, depth])
         target_tcp = target_tip - target_rot @ tcp_rot.T @ (tip - tcp_pos)
         limits = task.controller.settings
@@ -256,6 +256,28 @@ class CableExpert:
         rotation = s.gain * geometry.matrix_to_rotvec(target_rot @ tcp_rot.T) \
             / limits.max_rotation_rad
         return np.concatenate([_limit(translation, speed), _limit(rotation, 1.0)])
+
+
+def socket_approach(local: np.ndarray, angle: float, s: CableExpertSettings,
+                    success_depth_m: float) -> tuple[float, float]:
+    """The cable expert's last phase: the target depth of the plug's tip along the socket's
+    axis (negative: above the entrance) and the speed limit, from the tip's position
+    ``local`` relative to the aimed entrance and the plug's angle to the socket's axis.
+
+    Aligned, or in the corridor that the chamfer captures (3 mm) anywhere below the hover
+    height: push in. On the rim and off the corridor: back out to the hover height. Far off:
+    come across, no lower than it is (clear of the rim). Near but off the corridor: hold the
+    height (at most the hover height) and centre, as a person pauses to realign."""
+    lateral = float(np.hypot(local[0], local[1]))
+    aligned = lateral < s.lateral_tol_m and angle < s.angle_tol_rad
+    corridor = lateral < 2 * s.lateral_tol_m
+    if local[2] > -0.001 and not (aligned or corridor):
+        return -s.hover_m, 1.0
+    if aligned or (local[2] > -s.hover_m - 0.002 and corridor):
+        return success_depth_m + s.insert_overshoot_m, s.insert_speed
+    if lateral > 0.004 or angle > 4 * s.angle_tol_rad:
+        return -max(s.hover_m, -float(local[2])), 1.0
+    return max(float(local[2]), -s.hover_m), 1.0
 
 
 def _limit(vector: np.ndarray, bound: float) -> np.ndarray:

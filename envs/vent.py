@@ -69,7 +69,9 @@ class VentSettings:
     """What the vent task randomises and how it judges an episode."""
 
     max_grasp_offset_m: float = 0.008  # grasp point along the lid, from its centre
-    max_lid_tilt_deg: float = 8.0  # handle tilt in the fingers
+    # Handle tilt in the fingers: the peg's easy range. At 8 deg ACT-20 reached 72% (60-80)
+    # against the paper's 44%; at 15 it reaches 52% (44-64) (README, calibration).
+    max_lid_tilt_deg: float = 15.0
     max_gripper_yaw_deg: float = 15.0  # initial TCP yaw about the vertical
     start_offset_low: tuple[float, float, float] = (-0.04, -0.04, 0.08)
     start_offset_high: tuple[float, float, float] = (0.04, 0.04, 0.12)  # TCP - opening, m

@@ -10,7 +10,7 @@ import pytest
 import reshil_envs
 from reshil_envs import FailureReason
 from reshil_envs.cable import CABLE_VERTICES, CableConfig, winding_deg
-from reshil_envs.experts import CableExpert, CableExpertSettings
+from reshil_envs.experts import CableExpert, CableExpertSettings, socket_approach
 
 
 def _config(**changes) -> CableConfig:
@@ -151,3 +151,31 @@ def test_bad_settings_are_refused():
         reshil_envs.load("cable_2cam", routed_deg=400.0)
     with pytest.raises(ValueError, match="success_depth_m"):
         reshil_envs.load("cable_3cam", success_depth_m=0.5)
+
+
+def test_the_expert_measures_from_where_it_believes_the_socket_is(cable_env):
+    # The demonstrator's aiming error shifts the socket the expert heads for; its phase
+    # tests must read the tip from that believed socket (once, not twice: the bug that kept
+    # the human-like demos hovering for ~2.7x the expert's time).
+    cable_env.task.set_next_initial_config(_config())
+    cable_env.reset()
+    expert = CableExpert(cable_env)
+    truth = cable_env.task.tip_in_socket_frame(cable_env.physics)
+    np.testing.assert_allclose(expert.tip_from_aim(), truth, atol=1e-12)
+    expert.aim_offset_m = np.array([0.003, -0.002, 0.0])
+    np.testing.assert_allclose(expert.tip_from_aim(), truth - [0.003, -0.002, 0.0], atol=1e-12)
+
+
+@pytest.mark.parametrize("local, angle, expected", [
+    ((0.001, 0.0, -0.020), 0.0, (0.017, 0.4)),  # aligned: push in (success + overshoot)
+    ((0.0025, 0.0, -0.010), 0.05, (0.017, 0.4)),  # in the 3 mm corridor below hover: push in
+    ((0.0025, 0.0, -0.040), 0.05, (-0.025, 1.0)),  # corridor, high above: come down to hover
+    ((0.008, 0.0, 0.0), 0.0, (-0.025, 1.0)),  # on the rim, off the corridor: back out
+    ((0.020, 0.0, -0.050), 0.0, (-0.050, 1.0)),  # far off, high: come across at that height
+    ((0.020, 0.0, -0.010), 0.0, (-0.025, 1.0)),  # far off, low: up to hover, clear of the rim
+    ((0.0035, 0.0, -0.010), 0.0, (-0.010, 1.0)),  # near, off the corridor: hold and centre
+])
+def test_the_socket_approach_phases(local, angle, expected):
+    depth, speed = socket_approach(np.array(local), angle, CableExpertSettings(),
+                                   success_depth_m=0.012)
+    assert (depth, speed) == pytest.approx(expected, abs=1e-12)

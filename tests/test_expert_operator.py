@@ -41,7 +41,9 @@ def test_expert_solves_the_task(task):
 
 @pytest.mark.parametrize("task", TASKS)
 def test_operator_rescues_a_random_policy_without_driving_everything(task):
-    success, ratio = _run(task, "random", operator=True, episodes=_episodes(task))
+    # 20 episodes on every task: at the cable's ~90% (README), 8 episodes fall below 80%
+    # about one time in five, whatever the code; 20 do about one time in twenty.
+    success, ratio = _run(task, "random", operator=True, episodes=20)
     assert success >= 0.8
     assert 0.05 < ratio < 0.95
 
