@@ -75,7 +75,7 @@ class VentSettings:
     max_gripper_yaw_deg: float = 15.0  # initial TCP yaw about the vertical
     start_offset_low: tuple[float, float, float] = (-0.04, -0.04, 0.08)
     start_offset_high: tuple[float, float, float] = (0.04, 0.04, 0.12)  # TCP - opening, m
-    time_limit_s: float = 15.0  # 105 steps; the expert takes ~3.8 s
+    time_limit_s: float = 15.0  # 105 steps; the expert takes ~3.9 s
     jam_force_n: float = 50.0
     jam_steps: int = 3
     edge_in_depth_m: float = 0.004  # an edge's bottom corners this far below the top face
