@@ -22,7 +22,8 @@ into the socket.
 
 Randomisation ("Robot System and Tasks"): where the gripper holds the cable's end (the plug's
 offset along its axis), the initial gripper pose (position and yaw), and the post's and the
-socket's placement.
+socket's placement (the SPEC's; the paper names only the first two), within ±5 mm, as
+fixtures on a bench are placed.
 
 State observations (world frame, metres / radians / newtons):
 
@@ -33,6 +34,11 @@ State observations (world frame, metres / radians / newtons):
   estimate, error std ``grasp_noise_m``).
 - ``cable_keypoints`` (12): four points along the cable relative to the TCP, as a camera's
   cable tracker gives them (per-step noise of std ``keypoint_noise_m``).
+- ``socket_in_view`` (4): the socket's entrance relative to the plug's tip, and 1, while the
+  wrist cameras see it (within ``WRIST_VIEW_M`` laterally, at most ``WRIST_VIEW_HEIGHT_M``
+  above; per-step error of std ``wrist_view_noise_m``); zeros elsewhere. ``target_pos``
+  spans the whole route, so ACT, normalising it by its spread over the demos, barely reads
+  its last centimetre; this feature's spread is millimetres.
 - ``obstacle_pos`` (3), ``cable_3cam`` only: the post relative to the TCP, which the third
   (side) camera sees. In ``cable_2cam`` the post's place is not observed: the policy finds
   it by touch or routes with margin.
@@ -76,6 +82,8 @@ SOCKET_HEIGHT_M = 0.04
 SOCKET_HALF_SIZE_M = 0.025
 KEYPOINTS = np.linspace(0, CABLE_VERTICES - 1, 6).round().astype(int)[1:-1]
 CABLE_SUBSTEPS = 14  # 14 x 10.2 ms per control step: half the peg's, see CableRouting
+WRIST_VIEW_M = 0.04  # the wrist cameras see the socket with the plug's tip this close (laterally)
+WRIST_VIEW_HEIGHT_M = 0.08  # ... and at most this high above its entrance
 CABLE_BIT = 2  # contype/conaffinity bit: the cable touches the table, the post, the socket,
 # but not the gripper or the plug (it leaves the plug beside the fingers)
 
@@ -89,7 +97,9 @@ class CableSettings:
     max_gripper_yaw_deg: float = 15.0
     start_offset_low: tuple[float, float, float] = (-0.05, -0.13, 0.08)
     start_offset_high: tuple[float, float, float] = (0.01, -0.08, 0.11)  # TCP - post base
-    max_placement_m: float = 0.015  # post and socket, each axis
+    # post and socket, each axis. The paper randomises only the grasp and the gripper pose;
+    # at +-15 mm ACT-20 reached 4-18% (README, "Demonstrations and the ACT base policy")
+    max_placement_m: float = 0.005
     time_limit_s: float = 30.0  # 210 steps; the expert takes ~5.6 s
     jam_force_n: float = 50.0
     jam_steps: int = 3
@@ -98,11 +108,13 @@ class CableSettings:
     target_noise_m: float = 0.0005
     grasp_noise_m: float = 0.0005
     keypoint_noise_m: float = 0.003
+    wrist_view_noise_m: float = 0.0005  # per-step error of the wrist cameras' socket estimate
     controller: ControllerSettings = ControllerSettings()
 
     def __post_init__(self) -> None:
         check_settings(self, ("max_grasp_offset_m", "max_gripper_yaw_deg", "max_placement_m",
-                              "target_noise_m", "grasp_noise_m", "keypoint_noise_m"))
+                              "target_noise_m", "grasp_noise_m", "keypoint_noise_m",
+                              "wrist_view_noise_m"))
         if not 0 < self.success_depth_m < SOCKET_DEPTH_M:
             raise ValueError(f"success_depth_m must be in (0, {SOCKET_DEPTH_M}), got "
                              f"{self.success_depth_m}")
@@ -290,6 +302,7 @@ class CableRouting(InsertionTask):
         super()._reset_episode_state()
         self.failure_detail = ""
         self._keypoint_noise = np.zeros(12)
+        self._view_noise = np.zeros(3)
 
     def tip_in_socket_frame(self, physics) -> np.ndarray:
         """The plug's tip relative to the socket entrance (x, y lateral; z depth)."""
@@ -343,6 +356,7 @@ class CableRouting(InsertionTask):
                 lambda physics: np.array([self.initial_config.grasp_offset_m
                                           + self.initial_config.grasp_error_m])),
             "cable_keypoints": observable.Generic(self._observe_keypoints),
+            "socket_in_view": observable.Generic(self._observe_socket_in_view),
         }
         if self.settings.observe_obstacle:
             observables["obstacle_pos"] = observable.Generic(
@@ -353,7 +367,16 @@ class CableRouting(InsertionTask):
         super().before_step(physics, action, random_state)
         # the tracker's error for the observation after this step, from the task's stream
         self._keypoint_noise = random_state.normal(0.0, self.settings.keypoint_noise_m, 12)
+        self._view_noise = random_state.normal(0.0, self.settings.wrist_view_noise_m, 3)
 
+    def _observe_socket_in_view(self, physics) -> np.ndarray:
+        # the entrance relative to the plug's tip, and 1, while the wrist cameras see it
+        offset = self.goal_pose(physics)[0] - self.tool_point(physics)
+        visible = (np.hypot(offset[0], offset[1]) < WRIST_VIEW_M
+                   and -offset[2] < WRIST_VIEW_HEIGHT_M)
+        if not visible:
+            return np.zeros(4)
+        return np.concatenate([offset + self._view_noise, [1.0]])
 
     def _observe_keypoints(self, physics) -> np.ndarray:
         # four inner points: the clamp is fixed and the last vertex is at the plug

@@ -9,7 +9,8 @@ import pytest
 
 import reshil_envs
 from reshil_envs import FailureReason
-from reshil_envs.cable import CABLE_VERTICES, CableConfig, winding_deg
+from reshil_envs.cable import (CABLE_VERTICES, WRIST_VIEW_HEIGHT_M, WRIST_VIEW_M, CableConfig,
+                               winding_deg)
 from reshil_envs.experts import CableExpert, CableExpertSettings, socket_approach
 
 
@@ -93,13 +94,33 @@ def test_only_cable_3cam_observes_the_post():
     two, three = (reshil_envs.load(name, seed=0) for name in ("cable_2cam", "cable_3cam"))
     observed_two, observed_three = (set(env.reset().observation) for env in (two, three))
     assert observed_three - observed_two == {"obstacle_pos"}
-    assert {"target_pos", "plug_grasp_estimate", "cable_keypoints"} <= observed_two
+    assert {"target_pos", "plug_grasp_estimate", "cable_keypoints",
+            "socket_in_view"} <= observed_two
     timestep = three.reset()
     post = three.task.post_position(three.physics)
     np.testing.assert_allclose(timestep.observation["obstacle_pos"],
                                post - three.task.tcp_pose(three.physics)[0])
     assert set(three.task.cameras) == {"wrist_left", "wrist_right", "side"}
     assert set(two.task.cameras) == {"wrist_left", "wrist_right"}
+
+
+def test_the_wrist_cameras_see_the_socket_only_up_close():
+    env = reshil_envs.load("cable_2cam", seed=0, wrist_view_noise_m=0.0)
+    env.task.set_next_initial_config(_config())
+    timestep = env.reset()
+    np.testing.assert_array_equal(timestep.observation["socket_in_view"], np.zeros(4))
+    expert, seen = reshil_envs.make_expert(env), 0
+    while not timestep.last():
+        timestep = env.step(expert())
+        offset = env.task.goal_pose(env.physics)[0] - env.task.tool_point(env.physics)
+        view = timestep.observation["socket_in_view"]
+        if np.hypot(offset[0], offset[1]) < WRIST_VIEW_M and -offset[2] < WRIST_VIEW_HEIGHT_M:
+            np.testing.assert_allclose(view, [*offset, 1.0], atol=1e-12)
+            seen += 1
+        else:
+            np.testing.assert_array_equal(view, np.zeros(4))
+    assert env.task.success and seen >= 5  # it approached and went in under the cameras
+    env.close()
 
 
 def test_randomisation_covers_the_documented_ranges(cable_env):
