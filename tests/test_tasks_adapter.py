@@ -16,7 +16,7 @@ from reshil.tasks import ComposerEnv, make_env, observation_keys
 from conftest import TASKS
 
 STATE_DIMS = {"peg_in_hole_easy": 28, "peg_in_hole_hard": 28, "vent_insertion": 29,
-              "cable_2cam": 40, "cable_3cam": 43}
+              "cable_2cam": 44, "cable_3cam": 47}
 
 
 def test_every_task_has_a_documented_state_size():
