@@ -22,6 +22,7 @@ import time
 
 import torch
 
+import reshil
 from reshil import base_policy, demos, tasks
 from reshil_recipes.common import cache_cell
 
@@ -58,6 +59,7 @@ def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: i
     trained = time.perf_counter()
     summary = tasks.evaluate(task, f"base:{checkpoint_path}", episodes=episodes, seed=0)
     result = {**summary, "n_demos": n_demos, "train_seed": seed, "iterations": iterations,
+              "libraries": reshil.library_versions(),
               "collect_s": collected - start, "pretrain_s": trained - collected,
               "eval_s": time.perf_counter() - trained}
     result_file.write_text(json.dumps(result, indent=2))

@@ -23,6 +23,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.modules.models import ACTModel
 from torchrl.objectives import ACTLoss
 
+import reshil
 from reshil import keys
 
 CHECKPOINT_FORMAT = "reshil-act-1"
@@ -140,7 +141,8 @@ def pretrain(data: TensorDictBase, metadata: dict, config: ACTConfig = ACTConfig
             "observation_keys": list(metadata["observation_keys"]),
             "observation_dim": int(observation.shape[-1]), "action_dim": int(action.shape[-1]),
             "demonstrations": int(metadata["episodes"]), "config": dataclasses.asdict(config),
-            "stats": stats, "state_dict": model.state_dict()}
+            "libraries": reshil.library_versions(), "stats": stats,
+            "state_dict": model.state_dict()}
 
 
 def save_checkpoint(path: str | pathlib.Path, checkpoint: dict) -> pathlib.Path:

@@ -10,7 +10,8 @@ A dataset is a directory:
   episode's last step; every recorded episode succeeded).
 - ``metadata.json``: ``schema``, ``task``, ``seed``, ``episodes``, ``transitions``,
   ``attempts``, ``observation_keys``, ``observation_dim``, ``action_dim``, ``control_hz``,
-  ``demonstrator`` (its settings), ``reshil_version``, ``created`` (UTC).
+  ``demonstrator`` (its settings), ``reshil_version``, ``libraries`` (the versions of
+  ``reshil.library_versions()``), ``created`` (UTC).
 
 It is written to a temporary directory and renamed into place, so a crash never leaves a
 half-written dataset where a complete one is expected.
@@ -113,6 +114,7 @@ def collect(task: str, *, episodes: int, seed: int, out: str | pathlib.Path,
         "observation_dim": int(data[keys.OBSERVATION].shape[-1]),
         "action_dim": int(data[keys.ACTION].shape[-1]), "control_hz": tasks.CONTROL_HZ,
         "demonstrator": run["settings"], "reshil_version": reshil.__version__,
+        "libraries": reshil.library_versions(),
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
     return save_dataset(out, data, metadata, overwrite=overwrite), metadata

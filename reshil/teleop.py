@@ -203,7 +203,7 @@ def record(task: str, kind: str, *, episodes: int, seed: int, out, overwrite: bo
         "action_dim": int(data["action"].shape[-1]), "control_hz": tasks.CONTROL_HZ,
         "demonstrator": {"kind": "person", "device": kind,
                          "mapping": _mapping_dict(operator.mapping)},
-        "reshil_version": reshil.__version__,
+        "reshil_version": reshil.__version__, "libraries": reshil.library_versions(),
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
     return demos.save_dataset(out, data, metadata, overwrite=overwrite), metadata

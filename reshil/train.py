@@ -10,7 +10,8 @@ What is trained and how it is wired (env, base policy, actor, loss) is a recipe'
 
 The run folder::
 
-    RUN_DIR/config.json        the resolved config, with the recipe's name
+    RUN_DIR/config.json        the resolved config, with the recipe's name and the library
+                               versions (``reshil.library_versions()``)
     RUN_DIR/metrics.csv        one row per evaluation point (METRIC_COLUMNS)
     RUN_DIR/timing.json        where the wall time went: collecting (stepping the env,
                                shaping, storing), updating, evaluating, checkpointing
@@ -44,6 +45,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl.objectives import SoftUpdate
 
+import reshil
 from reshil import keys
 from reshil.buffers import PairedReplayBuffer
 from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
@@ -350,7 +352,8 @@ class RunFolder:
 
     def write_config(self, recipe: str, config: TrainConfig, extra: dict) -> None:
         self.path.mkdir(parents=True, exist_ok=True)
-        payload = {"recipe": recipe, "config": config.to_dict(), **extra}
+        payload = {"recipe": recipe, "config": config.to_dict(), **extra,
+                   "libraries": reshil.library_versions()}
         _atomic_write_text(self.path / "config.json", json.dumps(payload, indent=2))
 
     def read_config(self) -> dict:

@@ -83,6 +83,8 @@ def test_checkpoint_round_trips(checkpoint, tmp_path):
     loaded = base_policy.load_checkpoint(path, task="peg_in_hole_easy", observation_dim=28)
     for name, value in checkpoint["state_dict"].items():
         assert torch.equal(loaded["state_dict"][name], value)
+    assert loaded["libraries"] == checkpoint["libraries"]
+    assert loaded["libraries"]["torch"] == torch.__version__
     observation = torch.randn(28)
     a = FrozenACTPolicy(checkpoint)(TensorDict(observation=observation))["action_base"]
     b = FrozenACTPolicy(loaded)(TensorDict(observation=observation))["action_base"]

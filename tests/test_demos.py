@@ -5,10 +5,12 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import mujoco
 import numpy as np
 import pytest
 import torch
 
+import reshil
 import reshil_envs
 from reshil import cli, demos
 from reshil.tasks import make_env, observation_keys
@@ -51,6 +53,8 @@ def test_metadata_documents_the_dataset(dataset):
         dataclasses.asdict(DemonstratorSettings())))
     assert metadata["attempts"] >= metadata["episodes"]
     assert metadata["control_hz"] == 7.0 and metadata["reshil_version"]
+    assert metadata["libraries"]["torch"] == torch.__version__
+    assert metadata["libraries"]["mujoco"] == mujoco.__version__
 
 
 def test_flat_observation_matches_the_torchrl_env():
@@ -128,3 +132,11 @@ def test_demos_cli(dataset, tmp_path, capsys):
 def test_demonstrator_settings_validate_themselves(field, value):
     with pytest.raises(ValueError, match=field):
         DemonstratorSettings(**{field: value})
+
+
+def test_library_versions_name_every_numeric_library(monkeypatch):
+    versions = reshil.library_versions()
+    assert list(versions) == ["python", "reshil", *reshil.NUMERIC_LIBRARIES]
+    assert versions["torch"] == torch.__version__ and versions["numpy"] == np.__version__
+    monkeypatch.setattr(reshil, "NUMERIC_LIBRARIES", ("no_such_library_for_reshil",))
+    assert reshil.library_versions()["no_such_library_for_reshil"] == "not installed"

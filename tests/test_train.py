@@ -11,6 +11,7 @@ import pathlib
 import pytest
 import torch
 
+import reshil
 import reshil_recipes
 from reshil import base_policy, cli, demos, train
 from reshil.config import TrainConfig
@@ -39,6 +40,7 @@ def test_a_tiny_run_writes_the_run_folder(tiny, tmp_path, capsys):
     assert code == 0, out.err
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["recipe"] == "res_hil" and saved["config"]["budget_transitions_override"] == 60
+    assert saved["libraries"] == reshil.library_versions()
     rows = _metrics(run_dir)
     assert list(rows[0]) == train.METRIC_COLUMNS
     assert [int(r["transitions"]) for r in rows] == [0, 30, 60]
