@@ -140,8 +140,11 @@ def _cmd_demos_info(args: argparse.Namespace) -> int:
         return 0
     width = max(len(name) for name in info)
     for name, value in info.items():
-        shown = f"{value:.3f}" if isinstance(value, float) else value
-        print(f"{name.replace('_', ' '):<{width}}  {shown}")
+        if isinstance(value, float):
+            value = f"{value:.3f}"
+        elif isinstance(value, dict):
+            value = ", ".join(f"{library} {version}" for library, version in value.items())
+        print(f"{name.replace('_', ' '):<{width}}  {value}")
     return 0
 
 

@@ -133,5 +133,8 @@ def summary(path: str | pathlib.Path) -> dict:
         "observation_dim": metadata["observation_dim"],
         "action_dim": metadata["action_dim"],
         "mean_abs_action": float(data[keys.ACTION].abs().mean()),
-        "reshil_version": metadata["reshil_version"], "created": metadata["created"],
+        "reshil_version": metadata["reshil_version"],
+        # datasets written before the versions were recorded have none
+        "libraries": metadata.get("libraries", "not recorded"),
+        "created": metadata["created"],
     }

@@ -117,6 +117,9 @@ def test_demos_cli(dataset, tmp_path, capsys):
     assert cli.main(["demos", "info", str(dataset), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["episodes"] == 4 and info["demonstrator_success_rate"] > 0
+    assert info["libraries"] == reshil.library_versions()
+    assert cli.main(["demos", "info", str(dataset)]) == 0
+    assert f"torch {torch.__version__}, torchrl " in capsys.readouterr().out
     out = tmp_path / "cli"
     assert cli.main(["demos", "collect", "--task", "peg_in_hole_hard", "--n", "1",
                      "--out", str(out), "--quiet"]) == 0
