@@ -85,6 +85,7 @@ def test_checkpoint_round_trips(checkpoint, tmp_path):
         assert torch.equal(loaded["state_dict"][name], value)
     assert loaded["libraries"] == checkpoint["libraries"]
     assert loaded["libraries"]["torch"] == torch.__version__
+    assert loaded["torch_threads"] == torch.get_num_threads()
     observation = torch.randn(28)
     a = FrozenACTPolicy(checkpoint)(TensorDict(observation=observation))["action_base"]
     b = FrozenACTPolicy(loaded)(TensorDict(observation=observation))["action_base"]
