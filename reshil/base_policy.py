@@ -143,8 +143,7 @@ def pretrain(data: TensorDictBase, metadata: dict, config: ACTConfig = ACTConfig
             "demonstrations": int(metadata["episodes"]), "config": dataclasses.asdict(config),
             # the weights depend on the thread count too (matmul rounding): record both
             "libraries": reshil.library_versions(), "torch_threads": torch.get_num_threads(),
-            "stats": stats,
-            "state_dict": model.state_dict()}
+            "stats": stats, "state_dict": model.state_dict()}
 
 
 def save_checkpoint(path: str | pathlib.Path, checkpoint: dict) -> pathlib.Path:
