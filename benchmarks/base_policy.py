@@ -23,7 +23,7 @@ import time
 import torch
 
 import reshil
-from reshil import base_policy, demos, tasks
+from reshil import base_policy, demos, files, tasks
 from reshil_recipes.common import cache_cell
 
 PAPER = {  # the paper's Table II (final success, %)
@@ -62,7 +62,7 @@ def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: i
               "libraries": reshil.library_versions(),
               "collect_s": collected - start, "pretrain_s": trained - collected,
               "eval_s": time.perf_counter() - trained}
-    result_file.write_text(json.dumps(result, indent=2))
+    files.atomic_write_json(result_file, result)
     return result
 
 

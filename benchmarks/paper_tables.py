@@ -31,6 +31,7 @@ import statistics
 import sys
 import time
 
+from reshil import files
 from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
 from reshil.grid import execute
 from reshil.train import RunFolder
@@ -316,7 +317,9 @@ def figures(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
             axes.legend(loc="best", fontsize=7)
             figure.tight_layout()
             path = folder / f"{task}-{column.removesuffix('_window')}.png"
-            figure.savefig(path, dpi=120)
+            staging = files.staging_path(path)
+            figure.savefig(staging, dpi=120, format="png")
+            os.replace(staging, path)
             pyplot.close(figure)
             paths.append(path)
     return paths
@@ -367,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         text = tables(data, tasks, methods)
     (out / f"tables-{args.grid}.md").parent.mkdir(parents=True, exist_ok=True)
-    (out / f"tables-{args.grid}.md").write_text(text + "\n")
+    files.atomic_write_text(out / f"tables-{args.grid}.md", text + "\n")
     paths = figures(data, tasks, methods, out / "figures" / args.grid)
     print(text)
     print(f"\ntables: {out / f'tables-{args.grid}.md'}")

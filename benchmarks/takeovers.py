@@ -16,9 +16,7 @@ from __future__ import annotations
 import argparse
 import pathlib
 
-from tensordict import TensorDict
-
-from reshil import keys, train
+from reshil import files, keys, train
 from reshil.config import TRANSITIONS_PER_MINUTE
 
 
@@ -26,7 +24,8 @@ def windows(run_dir: pathlib.Path, window_minutes: float) -> list[dict]:
     checkpoint = train.RunFolder(run_dir).latest_checkpoint()
     if checkpoint is None:
         raise SystemExit(f"{run_dir} holds no checkpoint")
-    rows = TensorDict.load_memmap(checkpoint / "buffers" / "online" / "rows")
+    rows = files.load_memmap(checkpoint / "buffers" / "online" / "rows",
+                             what="the online replay buffer")
     intervention = rows[keys.INTERVENTION].reshape(-1)
     done = rows["next", keys.DONE].reshape(-1)
     size = int(window_minutes * TRANSITIONS_PER_MINUTE)

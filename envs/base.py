@@ -398,7 +398,15 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def validate_action(action) -> np.ndarray:
-    """Rejects an action before it reaches the simulation: wrong shape or non-finite."""
+    """Rejects an action before it reaches the simulation: a masked or non-real array (its
+    hidden or imaginary part would be dropped silently), a wrong shape, or non-finite."""
+    if isinstance(action, np.ma.MaskedArray):
+        raise ValueError("action is a masked array; pass plain numbers (masked entries "
+                         "would be executed as their hidden values)")
+    kind = np.asarray(action).dtype.kind
+    if kind not in "fiu":
+        raise ValueError(f"action must hold real numbers, got dtype "
+                         f"{np.asarray(action).dtype}")
     action = np.asarray(action, dtype=np.float64)
     if action.shape != (ACTION_DIM,):
         raise ValueError(

@@ -84,16 +84,17 @@ def demo_dataset(config: TrainConfig, *, progress: bool = True) -> pathlib.Path:
 
 def resolve_base(config: TrainConfig, *, progress: bool = True
                  ) -> tuple[pathlib.Path, pathlib.Path]:
-    """(base checkpoint, demo dataset) for a run: given, or made and cached."""
-    dataset = demo_dataset(config, progress=progress)
+    """(base checkpoint, demo dataset) for a run: given, or made and cached. What is given
+    is checked before anything is collected or pretrained."""
+    if config.base_checkpoint:
+        base_policy.load_checkpoint(config.base_checkpoint, task=config.task)
     if config.demos and not config.base_checkpoint:
         raise ValueError(f"demos={config.demos} needs the base policy trained on them: run "
                          f"`reshil pretrain --task {config.task} --demos {config.demos} "
                          "--out CKPT` and pass base_checkpoint=CKPT")
+    dataset = demo_dataset(config, progress=progress)
     if config.base_checkpoint:
-        path = pathlib.Path(config.base_checkpoint)
-        base_policy.load_checkpoint(path, task=config.task)  # fail early, clearly
-        return path, dataset
+        return pathlib.Path(config.base_checkpoint), dataset
     return base_checkpoint(config.task, config.n_demos, config.seed, config.base_cache,
                            iterations=base_policy.scaled_iterations(
                                config.n_demos, config.base_iterations_per_demo),
@@ -185,15 +186,25 @@ def envs(config: TrainConfig, make_base: Callable[..., TensorDictModuleBase]) ->
     checkpoint saves (env, operator; in async mode they live in the actor process).
     ``make_base(num_envs=1)`` must be picklable for async mode."""
     factory = CollectionEnv(config, make_base)
-    env, random_states = None, {}
+    env, random_states, episode_start = None, {}, None
     if not config.is_async():
         env, operator = factory.build()
+        base_env = env.base_env
         random_states["env"] = tasks.composer_env_of(env).random_state
+        watched = {"env": base_env}
         if config.operator == "sim":
             random_states["operator"] = operator.random_state
+            watched["operator"] = operator
+
+        def episode_start() -> dict:
+            return {name: part.episode_start_state for name, part in watched.items()}
     eval_env = evaluation_env(config, make_base)
+    # Per-step observation noise (the cable's) draws from the evaluation envs' generators:
+    # saved too, so that a resumed run evaluates as the uninterrupted one.
+    for index, generator in enumerate(tasks.evaluation_generators(eval_env)):
+        random_states[f"eval-{index}"] = generator
     return {"env": env, "make_env": factory, "eval_env": eval_env,
-            "random_states": random_states,
+            "random_states": random_states, "episode_start": episode_start,
             "eval_configs": tasks.evaluation_configs(eval_env, config.eval_episodes,
                                                      config.eval_seed),
             "set_configs": lambda configs: tasks.set_next_configs(eval_env, configs)}

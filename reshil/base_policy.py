@@ -13,7 +13,6 @@ The checkpoint holds only tensors and plain values, so it loads with
 from __future__ import annotations
 
 import dataclasses
-import os
 import pathlib
 from typing import Callable
 
@@ -24,7 +23,7 @@ from torchrl.modules.models import ACTModel
 from torchrl.objectives import ACTLoss
 
 import reshil
-from reshil import keys
+from reshil import files, keys
 
 CHECKPOINT_FORMAT = "reshil-act-1"
 STD_FLOOR = 1e-3  # normalisation: features that barely vary in the demos stay finite
@@ -149,34 +148,70 @@ def pretrain(data: TensorDictBase, metadata: dict, config: ACTConfig = ACTConfig
 def save_checkpoint(path: str | pathlib.Path, checkpoint: dict) -> pathlib.Path:
     """Writes atomically: a crash mid-write never corrupts an existing checkpoint."""
     path = pathlib.Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"cannot write the checkpoint to {path}: it is a folder")
     path.parent.mkdir(parents=True, exist_ok=True)
-    staging = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(checkpoint, staging)
-    os.replace(staging, path)
-    return path
+    return files.atomic_torch_save(checkpoint, path)
+
+
+CHECKPOINT_KEYS = {"task": str, "observation_keys": list, "observation_dim": int,
+                   "action_dim": int, "demonstrations": int, "config": dict, "stats": dict,
+                   "state_dict": dict}
 
 
 def load_checkpoint(path: str | pathlib.Path, *, task: str | None = None,
                     observation_dim: int | None = None) -> dict:
-    """Loads with ``weights_only=True`` and checks it is an ACT checkpoint for ``task`` with
-    ``observation_dim`` inputs (when given)."""
+    """Loads with ``weights_only=True`` and checks it is a whole ACT checkpoint for
+    ``task`` with ``observation_dim`` inputs (when given), whose weights fit its model."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        checkpoint = torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as error:  # torch raises several types for corrupt or unsafe files
-        raise ValueError(f"{path} is not a loadable weights-only checkpoint: "
-                         f"{str(error).splitlines()[0]}") from error
+    checkpoint = files.load_weights(path, what="ACT checkpoint")
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a reshil ACT checkpoint (format "
                          f"{CHECKPOINT_FORMAT!r})")
+    for name, kind in CHECKPOINT_KEYS.items():
+        if not isinstance(checkpoint.get(name), kind):
+            raise ValueError(f"{path}: {name!r} is missing or not a {kind.__name__}")
     if task is not None and checkpoint["task"] != task:
         raise ValueError(f"{path} was trained on {checkpoint['task']!r}, not {task!r}")
     if observation_dim is not None and checkpoint["observation_dim"] != observation_dim:
         raise ValueError(f"{path} expects observations of size "
                          f"{checkpoint['observation_dim']}, the env gives {observation_dim}")
+    try:
+        config = ACTConfig(**checkpoint["config"])
+    except TypeError as error:
+        raise ValueError(f"{path}: its ACT config does not fit this reshil: {error}") from None
+    model = _model(config, checkpoint["observation_dim"], checkpoint["action_dim"])
+    check_state_dict(model, checkpoint["state_dict"], path)
+    sizes = {"observation": checkpoint["observation_dim"], "action": checkpoint["action_dim"]}
+    for what, size in sizes.items():
+        for stat in ("mean", "std"):
+            value = checkpoint["stats"].get(f"{what}_{stat}")
+            if not isinstance(value, torch.Tensor) or tuple(value.shape) != (size,) or \
+                    not torch.isfinite(value).all() or (stat == "std" and (value <= 0).any()):
+                raise ValueError(f"{path}: its normalisation {what}_{stat} must be {size} "
+                                 "finite values (std > 0)")
     return checkpoint
+
+
+def check_state_dict(model: torch.nn.Module, state_dict: dict, path) -> None:
+    """One line on the first weight of ``state_dict`` that ``model`` cannot take (a missing
+    or extra name, a wrong shape): ``load_state_dict`` prints one line per tensor."""
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state_dict))
+    extra = sorted(set(state_dict) - set(expected))
+    if missing or extra:
+        raise ValueError(f"{path}: its weights do not fit the model ({len(missing)} missing, "
+                         f"{len(extra)} unexpected; first: "
+                         f"{(missing or extra)[0]!r})")
+    for name, tensor in state_dict.items():
+        if not isinstance(tensor, torch.Tensor) or tensor.shape != expected[name].shape:
+            shape = tuple(tensor.shape) if isinstance(tensor, torch.Tensor) else type(tensor)
+            raise ValueError(f"{path}: weight {name!r} has shape {shape}, the model needs "
+                             f"{tuple(expected[name].shape)}")
+        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+            raise ValueError(f"{path}: weight {name!r} holds NaN or inf")
 
 
 class FrozenACTPolicy(TensorDictModuleBase):

@@ -3,14 +3,13 @@ and every intervention transition), sampled in exact halves (SPEC section 4.4)."
 
 from __future__ import annotations
 
-import json
 import pathlib
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from reshil import keys
+from reshil import files, keys
 
 
 def _buffer(capacity: int) -> ReplayBuffer:
@@ -96,7 +95,8 @@ class PairedReplayBuffer:
 
         TorchRL's ``ReplayBuffer.dumps`` memory-maps the whole preallocated capacity (and
         refuses an empty storage); this writes only the filled rows, as TensorDict memory
-        maps, so a checkpoint costs what the data costs.
+        maps with their manifests (``reshil.files``), so a checkpoint costs what the data
+        costs and a truncated one is refused when read.
         """
         path = pathlib.Path(path)
         for name, buffer in (("online", self.online), ("demo", self.demo)):
@@ -104,25 +104,48 @@ class PairedReplayBuffer:
             folder.mkdir(parents=True, exist_ok=True)
             rows = len(buffer)
             if rows:
-                buffer.storage[:rows].memmap_(folder / "rows")
+                files.save_memmap(buffer.storage[:rows], folder / "rows")
             cursor = int(getattr(buffer.writer, "_cursor", rows))
-            (folder / "buffer.json").write_text(json.dumps({"rows": rows, "cursor": cursor}))
+            files.atomic_write_json(folder / "buffer.json", {"rows": rows, "cursor": cursor})
 
     def loads(self, path: str | pathlib.Path) -> None:
-        """Reads both buffers back from ``dumps(path)``, replacing what they held."""
+        """Reads both buffers back from ``dumps(path)``, replacing what they held; a
+        missing, truncated or inconsistent file is a one-line error naming it."""
         path = pathlib.Path(path)
-        for name in ("online", "demo"):
-            if not (path / name / "buffer.json").is_file():
-                raise FileNotFoundError(f"no {name} buffer under {path}")
         capacity = self.online.storage.max_size
+        loaded = {}
         for name in ("online", "demo"):
             folder = path / name
-            info = json.loads((folder / "buffer.json").read_text())
+            info = files.read_json(folder / "buffer.json", what=f"the {name} buffer's size")
+            if not isinstance(info, dict) or not all(
+                    isinstance(info.get(k), int) and not isinstance(info.get(k), bool)
+                    for k in ("rows", "cursor")):
+                raise files.DataFileError(f"{folder / 'buffer.json'} must hold integer rows "
+                                          "and cursor")
+            rows, cursor = info["rows"], info["cursor"]
+            # a round-robin writer's cursor is the row count until the buffer is full
+            if not ((0 <= rows < capacity and cursor == rows)
+                    or (rows == capacity and 0 <= cursor < capacity)):
+                raise files.DataFileError(f"{folder / 'buffer.json'}: rows {rows} and cursor "
+                                          f"{cursor} do not fit a buffer of {capacity}")
             buffer = _buffer(capacity)
-            if info["rows"]:
-                buffer.extend(TensorDict.load_memmap(folder / "rows").to_tensordict())
-                buffer.writer._cursor = info["cursor"]
-            setattr(self, name, buffer)
+            if rows:
+                data = files.load_memmap(folder / "rows", what=f"the {name} replay buffer")
+                if data.batch_dims != 1 or data.shape[0] != rows:
+                    raise files.DataFileError(f"{folder / 'rows'} holds {tuple(data.shape)} "
+                                              f"rows, {folder / 'buffer.json'} says {rows}")
+                buffer.extend(data)
+                buffer.writer._cursor = cursor
+            elif (folder / "rows").exists():
+                raise files.DataFileError(f"{folder / 'buffer.json'} says 0 rows, but "
+                                          f"{folder / 'rows'} exists")
+            loaded[name] = buffer
+        online, demo = (loaded[name] for name in ("online", "demo"))
+        if len(online) and len(demo) and \
+                set(online[:1].keys(True, True)) != set(demo[:1].keys(True, True)):
+            raise files.DataFileError(f"{path}: the online and demo buffers hold different "
+                                      "keys")
+        self.online, self.demo = online, demo
 
 
 def label_demonstrations(demonstrations: TensorDictBase, base_policy, *,

@@ -154,11 +154,16 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
 
     from reshil import base_policy, demos
 
+    from reshil import files, tasks
+
+    tasks.check_task_name(args.task)
+    files.check_output_file(args.out)  # before minutes of training
     data, metadata = demos.load_dataset(args.demos)
     if metadata["task"] != args.task:
         raise ValueError(f"{args.demos} holds demonstrations of {metadata['task']!r}, "
                          f"not {args.task!r}")
-    iterations = args.iterations or base_policy.scaled_iterations(metadata["episodes"])
+    iterations = (base_policy.scaled_iterations(metadata["episodes"])
+                  if args.iterations is None else args.iterations)
     config = base_policy.ACTConfig(iterations=iterations, seed=args.seed,
                                    chunk_size=args.chunk_size, hidden_dim=args.hidden_dim)
     threads = torch.get_num_threads()
@@ -190,14 +195,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
     import torch
 
     import reshil_recipes
-    from reshil import train
+    from reshil import files, train
     from reshil.config import TrainConfig
 
     if args.resume:
-        if args.recipe or args.overrides:
-            raise ValueError("--resume RUN_DIR continues a run with its saved recipe and "
-                             "config; give no recipe or key=value with it")
-        saved = train.RunFolder(args.resume).read_config()
+        if args.recipe or args.overrides or args.out or args.overwrite:
+            raise ValueError("--resume RUN_DIR continues a run with its saved recipe, config "
+                             "and folder; give no recipe, key=value, --out or --overwrite "
+                             "with it")
+        folder = train.RunFolder(args.resume)
+        saved = folder.read_config()
         recipe, run_dir = saved["recipe"], pathlib.Path(args.resume)
         module, _ = reshil_recipes.resolve(recipe)
         config = TrainConfig.from_dict(saved["config"])
@@ -207,17 +214,22 @@ def _cmd_train(args: argparse.Namespace) -> int:
                              f"{', '.join(reshil_recipes.recipe_names())}")
         recipe = args.recipe
         module, values = reshil_recipes.resolve(recipe)
-        config = TrainConfig.from_overrides(args.overrides, base=values)
+        config = TrainConfig.from_overrides(args.overrides, base=values).with_absolute_paths()
         run_dir = pathlib.Path(args.out or f"runs/train/{recipe}-{config.task}-seed{config.seed}")
-        if (run_dir / "config.json").exists() and not args.overwrite:
+        folder = train.RunFolder(run_dir)
+        files.check_output_folder(run_dir)
+        if folder.holds_run() and not args.overwrite:
             raise FileExistsError(f"{run_dir} holds a run; continue it with --resume {run_dir}, "
                                   "or pass --overwrite or another --out")
-        if run_dir.exists() and args.overwrite:
-            import shutil
-
-            shutil.rmtree(run_dir)
+        if run_dir.is_dir() and any(run_dir.iterdir()) and not folder.holds_run():
+            raise FileExistsError(f"{run_dir} holds files that are not a reshil run; give "
+                                  "another --out (--overwrite replaces only a run)")
+    train.check_logger(config.logger)
     torch.set_num_threads(config.threads)  # the env and the learner share the cores
     setup = module.build(config, progress=not args.quiet)
+    if not args.resume and args.overwrite and folder.holds_run():
+        # only now: everything the new run needs (its base, demonstrations, logger) is there
+        files.remove(run_dir)
     logger = train.make_logger(config.logger, run_dir, recipe)
     rows = train.train(setup, config, run_dir, recipe=recipe, resume=bool(args.resume),
                        logger=logger, progress=not args.quiet)
@@ -255,11 +267,34 @@ class _Parser(argparse.ArgumentParser):
         return super().format_help()
 
 
+def _seed(text: str) -> int:
+    """An argparse type: a seed numpy's generators take."""
+    value = _integer(text)
+    if not 0 <= value <= 2**32 - 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2**32 - 1], got {value}")
+    return value
+
+
+def _positive(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    value = _integer(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _integer(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text[:40]!r}") from None
+
+
 def _add_person_arguments(parser: argparse.ArgumentParser) -> None:
     """--task, --device and --seed of the commands where a person drives a task."""
     parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
     parser.add_argument("--device", required=True, choices=["keyboard", "spacemouse", "gamepad"])
-    parser.add_argument("--seed", type=int, default=0, help="seeds the initial configurations")
+    parser.add_argument("--seed", type=_seed, default=0, help="seeds the initial configurations")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -291,9 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--operator", choices=["sim"], default=None,
         help="put the simulated operator in the loop: it takes over when the motion is "
              "likely to fail and releases once the task is recoverable")
-    eval_parser.add_argument("--episodes", type=int, default=50,
+    eval_parser.add_argument("--episodes", type=_positive, default=50,
                              help="number of episodes (default: 50, the paper's protocol)")
-    eval_parser.add_argument("--seed", type=int, default=0,
+    eval_parser.add_argument("--seed", type=_seed, default=0,
                              help="fixes the initial configurations, the random policy and "
                                   "the operator (default: 0)")
     eval_parser.add_argument("--json", action="store_true",
@@ -312,7 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "a look at the robot, the object and the target. Renders offscreen "
                     "(MUJOCO_GL=egl); no display needed.")
     render_parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
-    render_parser.add_argument("--seed", type=int, default=0,
+    render_parser.add_argument("--seed", type=_seed, default=0,
                                help="picks the initial configuration (default: 0)")
     render_parser.add_argument("--out", required=True, help="directory for the PNGs")
     render_parser.add_argument("--size", type=int, default=256,
@@ -332,9 +367,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "memory map plus metadata.json; schema in reshil/demos.py). Initial "
                     "configurations are drawn apart from the evaluation configurations.")
     collect_parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
-    collect_parser.add_argument("--n", type=int, default=20,
+    collect_parser.add_argument("--n", type=_positive, default=20,
                                 help="successful demonstrations to record (default: 20)")
-    collect_parser.add_argument("--seed", type=int, default=0,
+    collect_parser.add_argument("--seed", type=_seed, default=0,
                                 help="seeds the configurations and the demonstrator")
     collect_parser.add_argument("--out", required=True, help="dataset directory to write")
     collect_parser.add_argument("--overwrite", action="store_true",
@@ -350,7 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "Insert/Delete, Home/End and [ / ] rotate; Enter toggles holding "
                     "control. Needs a display.")
     _add_person_arguments(record_parser)
-    record_parser.add_argument("--n", type=int, default=20,
+    record_parser.add_argument("--n", type=_positive, default=20,
                                help="successful demonstrations to record (default: 20)")
     record_parser.add_argument("--out", required=True, help="dataset directory to write")
     record_parser.add_argument("--overwrite", action="store_true",
@@ -371,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "control. SpaceMouse: needs hidapi (pip install -e \".[devices]\"). "
                     "Needs a display (a desktop, or xvfb-run).")
     _add_person_arguments(teleop_parser)
-    teleop_parser.add_argument("--episodes", type=int, default=5,
+    teleop_parser.add_argument("--episodes", type=_positive, default=5,
                                help="episodes to drive (default: 5)")
     teleop_parser.set_defaults(func=_cmd_teleop)
 
@@ -386,14 +421,14 @@ def build_parser() -> argparse.ArgumentParser:
     pretrain_parser.add_argument("--out", required=True, help="checkpoint file to write")
     defaults = ACT_DEFAULTS
     pretrain_parser.add_argument(
-        "--iterations", type=int, default=None,
+        "--iterations", type=_positive, default=None,
         help="training iterations (default: 100 per demonstration, e.g. 2000 for 20 demos)")
-    pretrain_parser.add_argument("--chunk-size", type=int, default=defaults.chunk_size,
+    pretrain_parser.add_argument("--chunk-size", type=_positive, default=defaults.chunk_size,
                                  help=f"actions per chunk (default: {defaults.chunk_size})")
-    pretrain_parser.add_argument("--hidden-dim", type=int, default=defaults.hidden_dim,
+    pretrain_parser.add_argument("--hidden-dim", type=_positive, default=defaults.hidden_dim,
                                  help=f"transformer width (default: {defaults.hidden_dim})")
-    pretrain_parser.add_argument("--seed", type=int, default=0)
-    pretrain_parser.add_argument("--threads", type=int, default=2,
+    pretrain_parser.add_argument("--seed", type=_seed, default=0)
+    pretrain_parser.add_argument("--threads", type=_positive, default=2,
                                  help="torch threads (default: 2, the machine's cores)")
     pretrain_parser.add_argument("--quiet", action="store_true", help="no progress bar")
     pretrain_parser.set_defaults(func=_cmd_pretrain)
@@ -433,15 +468,33 @@ class _ACTDefaults:
 ACT_DEFAULTS = _ACTDefaults()
 
 
+def _one_line(error: BaseException) -> str:
+    """The error as one line of at most 300 characters (a long path is cut)."""
+    if isinstance(error, OSError) and error.strerror and error.filename:
+        text = f"{error.strerror}: {error.filename}"
+    else:
+        text = str(error)
+    text = " ".join(text.split())
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from reshil.devices import DeviceUnavailable
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    # Options and key=value items in any order: argparse stops filling the train
+    # command's key=value list at the first option, so the rest is collected here.
+    args, extras = parser.parse_known_args(argv)
+    if extras:
+        overrides = [item for item in extras if "=" in item and not item.startswith("-")]
+        unknown = [item for item in extras if item not in overrides]
+        if args.command != "train" or unknown:
+            parser.error(f"unrecognized arguments: {' '.join(unknown or extras)[:200]}")
+        args.overrides = [*args.overrides, *overrides]
     try:
         return args.func(args)
-    except (ValueError, FileExistsError, FileNotFoundError, DeviceUnavailable) as error:
-        parser.exit(2, f"reshil {args.command}: error: {error}\n")
+    except (ValueError, OSError, DeviceUnavailable) as error:
+        parser.exit(2, f"reshil {args.command}: error: {_one_line(error)}\n")
 
 
 if __name__ == "__main__":

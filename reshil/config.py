@@ -10,7 +10,7 @@ starts, how often to evaluate) is a field here with the reason for its value.
     >>> TrainConfig.from_overrides(["lambda_cb=0"])
     Traceback (most recent call last):
     ...
-    ValueError: unknown config key 'lambda_cb' (did you mean lambda_bc?); valid keys: ...
+    ValueError: unknown config key 'lambda_cb'; did you mean lambda_bc, lambda_int, lambda_res? (`reshil train RECIPE --help` lists every key)
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
+import math
+import pathlib
 import typing
 from typing import Any, Literal
 
@@ -26,6 +28,14 @@ PERSON_OPERATORS = ("keyboard", "spacemouse", "gamepad")  # a person at a device
 # SPEC section 5: 20 simulated minutes on peg-in-hole easy, 45 on every other task.
 PAPER_BUDGET_MINUTES = {"peg_in_hole_easy": 20.0}
 OTHER_TASKS_BUDGET_MINUTES = 45.0
+
+
+MAX_SEED = 2**32 - 1  # numpy's generators take seeds in [0, 2**32 - 1]
+# Rows each replay buffer may hold: two buffers of 10M rows of a state task (~0.4 kB a row)
+# take ~8 GB; far beyond any budget here (45 simulated minutes are 18,900 transitions).
+MAX_BUFFER_CAPACITY = 10_000_000
+MAX_WIDTH = 4096  # of a hidden layer: wider does not fit a CPU learner's memory or time
+PATH_KEYS = ("base_checkpoint", "demos", "base_cache")  # stored absolute in config.json
 
 
 def paper_budget_minutes(task: str) -> float:
@@ -157,6 +167,19 @@ class TrainConfig:
     threads: int = _field(1, "torch threads (1: the env and the learner share the cores)")
 
     def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"{field.name} must be a finite number, got {value!r}")
+        for name in ("seed", "eval_seed"):
+            if not 0 <= getattr(self, name) <= MAX_SEED:
+                raise ValueError(f"{name} must be in [0, 2**32 - 1], got {getattr(self, name)}")
+        if self.buffer_capacity > MAX_BUFFER_CAPACITY:
+            raise ValueError(f"buffer_capacity must be <= {MAX_BUFFER_CAPACITY:,}, got "
+                             f"{self.buffer_capacity:,}")
+        if self.hidden_sizes and max(self.hidden_sizes) > MAX_WIDTH:
+            raise ValueError(f"hidden_sizes must be at most {MAX_WIDTH} wide, got "
+                             f"{self.hidden_sizes!r}")
         if self.budget_minutes == 0:  # frozen: resolve the task's budget once, here
             object.__setattr__(self, "budget_minutes", paper_budget_minutes(self.task))
         positive = ("budget_minutes", "n_demos", "base_iterations_per_demo", "batch_size",
@@ -220,6 +243,13 @@ class TrainConfig:
     def eval_every_transitions(self) -> int:
         return max(1, round(self.eval_every_minutes * TRANSITIONS_PER_MINUTE))
 
+    def with_absolute_paths(self) -> TrainConfig:
+        """The same config with its paths (``PATH_KEYS``) absolute: a run folder then
+        resumes from any working directory."""
+        return dataclasses.replace(self, **{
+            name: str(pathlib.Path(getattr(self, name)).absolute())
+            for name in PATH_KEYS if getattr(self, name)})
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
@@ -264,10 +294,10 @@ def check_keys(values: dict) -> None:
     valid = [field.name for field in dataclasses.fields(TrainConfig)]
     for name in values:
         if name not in valid:
-            close = difflib.get_close_matches(name, valid, n=1)
-            hint = f" (did you mean {close[0]}?)" if close else ""
-            raise ValueError(f"unknown config key {name!r}{hint}; valid keys: "
-                             f"{', '.join(valid)}")
+            close = difflib.get_close_matches(str(name), valid, n=3, cutoff=0.5)
+            hint = f"; did you mean {', '.join(sorted(close))}?" if close else ""
+            raise ValueError(f"unknown config key {str(name)[:80]!r}{hint} (`reshil train "
+                             "RECIPE --help` lists every key)")
 
 
 def _coerce(name: str, hint: Any, value: Any) -> Any:
@@ -288,9 +318,13 @@ def _coerce(name: str, hint: Any, value: Any) -> Any:
                 raise ValueError("expected an integer")
             return int(str(value).replace("_", "")) if isinstance(value, str) else int(value)
         if hint is float:
+            if isinstance(value, bool):
+                raise ValueError("expected a number")
             return float(value)
         if hint is str:
-            return str(value)
+            if not isinstance(value, str):
+                raise ValueError("expected a string")
+            return value
         if origin is tuple:
             items = value.split(",") if isinstance(value, str) else list(value)
             return tuple(int(item) for item in items)
@@ -298,6 +332,7 @@ def _coerce(name: str, hint: Any, value: Any) -> Any:
             if value not in typing.get_args(hint):
                 raise ValueError(f"expected one of {', '.join(typing.get_args(hint))}")
             return value
-    except ValueError as error:
-        raise ValueError(f"bad value for {name}: {value!r} ({error})") from None
+    except (ValueError, TypeError, OverflowError) as error:
+        shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
+        raise ValueError(f"bad value for {name}: {shown} ({error})") from None
     raise TypeError(f"no parser for {name} of type {hint}")

@@ -13,8 +13,9 @@ A dataset is a directory:
   ``demonstrator`` (its settings), ``reshil_version``, ``libraries`` (the versions of
   ``reshil.library_versions()``), ``created`` (UTC).
 
-It is written to a temporary directory and renamed into place, so a crash never leaves a
-half-written dataset where a complete one is expected.
+It is written to a staging directory and renamed into place, so a crash never leaves a
+half-written dataset where a complete one is expected; ``data/MANIFEST.json`` records each
+file's size and checksum, and loading checks them (``reshil.files``).
 """
 
 from __future__ import annotations
@@ -23,14 +24,13 @@ import datetime
 import json
 import os
 import pathlib
-import shutil
 from typing import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 
 import reshil
-from reshil import keys
+from reshil import files, keys
 
 SCHEMA = 1
 
@@ -54,46 +54,101 @@ def build_dataset(arrays: dict) -> TensorDict:
 
 
 def check_output(path: str | pathlib.Path, *, overwrite: bool) -> pathlib.Path:
+    """``path`` if a dataset may be written there: new, or (with ``overwrite``) a dataset."""
     path = pathlib.Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass --overwrite to replace it")
-    return path
+    if path.exists() and not (path / "metadata.json").is_file():
+        raise FileExistsError(f"{path} exists and is not a demonstration dataset; "
+                              "--overwrite replaces only a dataset")
+    return files.check_output_folder(path)
 
 
 def save_dataset(path: str | pathlib.Path, data: TensorDictBase, metadata: dict, *,
                  overwrite: bool = False) -> pathlib.Path:
-    """Writes ``data`` and ``metadata`` to ``path`` atomically (temporary dir, rename)."""
+    """Writes ``data`` (with its manifest) and ``metadata`` to a staging folder and renames
+    it to ``path``."""
     path = check_output(path, overwrite=overwrite)
-    staging = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    if staging.exists():
-        shutil.rmtree(staging)
-    staging.mkdir(parents=True)
-    data.memmap_(staging / "data")
-    (staging / "metadata.json").write_text(json.dumps(metadata, indent=2, sort_keys=True))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    staging = files.staging_path(path)
+    files.remove(staging)
+    staging.mkdir()
+    files.save_memmap(data, staging / "data")
+    files.atomic_write_json(staging / "metadata.json", metadata)
     if path.exists():
-        shutil.rmtree(path)
+        files.remove(path)
     os.replace(staging, path)
     return path
 
 
+# metadata.json: each key a dataset must have, and its type.
+METADATA_TYPES = {"schema": int, "task": str, "seed": int, "episodes": int,
+                  "transitions": int, "attempts": int, "observation_keys": list,
+                  "observation_dim": int, "action_dim": int, "control_hz": (int, float),
+                  "reshil_version": str, "created": str}
+
+
+def _check_metadata(metadata, meta_file: pathlib.Path) -> dict:
+    if not isinstance(metadata, dict):
+        raise files.DataFileError(f"{meta_file} must hold a JSON object, got "
+                                  f"{type(metadata).__name__}")
+    if metadata.get("schema") != SCHEMA:
+        raise files.DataFileError(f"{meta_file}: dataset schema {metadata.get('schema')!r}; "
+                                  f"this version of reshil reads schema {SCHEMA}")
+    for name, kind in METADATA_TYPES.items():
+        value = metadata.get(name)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise files.DataFileError(f"{meta_file}: {name!r} is missing or not "
+                                      f"{getattr(kind, '__name__', 'a number')}")
+    for name in ("episodes", "transitions", "attempts", "observation_dim", "action_dim",
+                 "control_hz"):
+        if metadata[name] < 1:
+            raise files.DataFileError(f"{meta_file}: {name!r} must be >= 1, got "
+                                      f"{metadata[name]}")
+    if metadata["attempts"] < metadata["episodes"]:
+        raise files.DataFileError(f"{meta_file}: fewer attempts ({metadata['attempts']}) "
+                                  f"than episodes ({metadata['episodes']})")
+    return metadata
+
+
+def _check_data(data: TensorDictBase, metadata: dict, path: pathlib.Path) -> None:
+    n, obs, act = metadata["transitions"], metadata["observation_dim"], metadata["action_dim"]
+    expected = {keys.OBSERVATION: (n, obs), keys.ACTION: (n, act), "episode": (n,),
+                "step": (n,), ("next", keys.OBSERVATION): (n, obs),
+                ("next", keys.REWARD): (n, 1), ("next", keys.DONE): (n, 1),
+                ("next", keys.TERMINATED): (n, 1)}
+    for key, shape in expected.items():
+        value = data.get(key, None)
+        name = "/".join(key) if isinstance(key, tuple) else key
+        if value is None:
+            raise files.DataFileError(f"{path}: the data has no {name!r}")
+        if tuple(value.shape) != shape:
+            raise files.DataFileError(f"{path}: {name!r} has shape {tuple(value.shape)}, "
+                                      f"metadata.json implies {shape}")
+    episode = data["episode"]
+    if int(episode.min()) < 0 or int(episode.max()) >= metadata["episodes"]:
+        raise files.DataFileError(f"{path}: episode numbers outside 0..{metadata['episodes'] - 1}")
+    if not torch.isfinite(data[keys.OBSERVATION]).all() or \
+            not torch.isfinite(data[keys.ACTION]).all():
+        raise files.DataFileError(f"{path}: observations or actions hold NaN or inf")
+
+
 def load_dataset(path: str | pathlib.Path) -> tuple[TensorDictBase, dict]:
-    """Reads a dataset written by ``save_dataset``; clear errors for what is not one."""
+    """Reads a dataset written by ``save_dataset``: the data checked against its manifest
+    and against ``metadata.json``, loaded without unpickling anything; one-line errors
+    for what is not a whole dataset."""
     path = pathlib.Path(path)
     meta_file, data_dir = path / "metadata.json", path / "data"
     if not meta_file.is_file() or not data_dir.is_dir():
         raise FileNotFoundError(f"{path} is not a demonstration dataset: it needs "
                                 "metadata.json and data/ (see reshil.demos)")
-    try:
-        metadata = json.loads(meta_file.read_text())
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{meta_file} is not valid JSON: {error}") from error
-    if metadata.get("schema") != SCHEMA:
-        raise ValueError(f"{path} has dataset schema {metadata.get('schema')!r}; this "
-                         f"version of reshil reads schema {SCHEMA}")
-    data = TensorDict.load_memmap(data_dir)
-    if data.shape[0] != metadata["transitions"]:
-        raise ValueError(f"{path}: metadata says {metadata['transitions']} transitions, "
-                         f"data holds {data.shape[0]}")
+    metadata = _check_metadata(files.read_json(meta_file, what="dataset metadata"),
+                               meta_file)
+    data = files.load_memmap(data_dir, what="demonstration data")
+    if data.batch_dims != 1 or data.shape[0] != metadata["transitions"]:
+        raise files.DataFileError(f"{path}: metadata says {metadata['transitions']} "
+                                  f"transitions, the data holds {tuple(data.shape)}")
+    _check_data(data, metadata, path)
     return data, metadata
 
 

@@ -24,6 +24,8 @@ GYM_IDS = {
 def register() -> None:
     for gym_id, task in GYM_IDS.items():
         if gym_id not in gymnasium.registry:
+            # make_vec's default: a vector env that checks every action before stepping
             gymnasium.register(id=gym_id, entry_point="reshil.tasks:GymnasiumEnv",
+                               vector_entry_point="reshil.tasks:GymnasiumVectorEnv",
                                kwargs={"task": task}, max_episode_steps=None,
                                disable_env_checker=False)

@@ -97,6 +97,14 @@ class NStepStream:
         self._held = window[ready:]
         return out[:ready]
 
+    def get_state(self) -> TensorDictBase | None:
+        """The rows held back (their windows not complete yet); ``set_state`` takes them
+        back."""
+        return self._held
+
+    def set_state(self, held: TensorDictBase | None) -> None:
+        self._held = held
+
     def pending(self, tail: TensorDictBase | None = None) -> TensorDictBase | None:
         parts = [td for td in (self._held, tail) if td is not None and td.shape[0] > 0]
         if not parts:

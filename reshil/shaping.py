@@ -146,6 +146,18 @@ class InterventionRewardShaper:
         self._onsets.clear()
         return held
 
+    def get_state(self) -> dict:
+        """What the stream holds, per env: the held rows (``held``), and the flag and onset
+        count of the episode running at the first held row; ``set_state`` takes it back,
+        so a resumed run shapes as if it had not stopped."""
+        return {"held": dict(self._held), "previous": dict(self._previous),
+                "onsets": dict(self._onsets)}
+
+    def set_state(self, state: dict) -> None:
+        self._held = dict(state["held"])
+        self._previous = {int(env): bool(flag) for env, flag in state["previous"].items()}
+        self._onsets = {int(env): int(count) for env, count in state["onsets"].items()}
+
     def _process(self, env: int, new: TensorDictBase) -> TensorDictBase:
         new = new.clone(False)
         new.set(self.shaped_key, new.get(self.reward_key).clone())  # penalties come next

@@ -23,7 +23,7 @@ import dataclasses
 from typing import Callable, Literal
 
 import reshil_envs  # first: it sets MUJOCO_GL=egl, which must precede importing dm_control
-from reshil_envs.base import CONTROL_HZ, FailureReason
+from reshil_envs.base import CONTROL_HZ, FailureReason, validate_action
 
 import gymnasium  # noqa: E402
 import numpy as np  # noqa: E402
@@ -94,6 +94,12 @@ class ComposerEnv(DMControlWrapper):
             return
         self._env.random_state.seed(seed % 2**32)
         self.reset()
+
+    def _reset(self, tensordict=None, **kwargs):
+        # The generator's state before the reset draws the episode's configuration: with
+        # the episode's actions, it replays the episode (a resumed training run does).
+        self.episode_start_state = self._env.random_state.get_state()
+        return super()._reset(tensordict, **kwargs)
 
     def _make_specs(self, env) -> None:
         super()._make_specs(env)
@@ -177,18 +183,64 @@ def _sub_envs(env) -> list | None:
     return base._envs  # SerialEnv keeps its envs in _envs
 
 
+def evaluation_generators(env) -> list[np.random.RandomState]:
+    """The composer generators of a ``make_env`` env, or of each sub-env of a
+    ``make_batched_env`` env."""
+    sub_envs = _sub_envs(env)
+    return [composer_env_of(sub).random_state for sub in (sub_envs or [env])]
+
+
 def set_next_config(env, config) -> None:
     """Pins the next reset of a ``make_env`` env to ``config``."""
     composer_env_of(env).task.set_next_initial_config(config)
 
 
+def check_batch_actions(actions, stepped=None) -> None:
+    """Checks the action of every sub-env that is about to step (``stepped``: a mask, all
+    when None) before any does: sub-envs step one after another, and a bad action met
+    half-way would leave the batch half-stepped."""
+    rows = np.asarray(actions.detach().cpu() if isinstance(actions, torch.Tensor) else actions)
+    rows = rows.reshape(rows.shape[0], -1) if rows.ndim else rows
+    for index, row in enumerate(rows):
+        if stepped is not None and not bool(stepped[index]):
+            continue
+        try:
+            validate_action(row)
+        except ValueError as error:
+            raise ValueError(f"sub-env {index}: {error}; no sub-env was stepped") from None
+
+
+class CheckedSerialEnv(SerialEnv):
+    """TorchRL's ``SerialEnv`` that checks every sub-env's action before any steps."""
+
+    def _step(self, tensordict):
+        stepped = tensordict.get("_step", None)
+        check_batch_actions(tensordict.get("action"),
+                            None if stepped is None else stepped.reshape(-1))
+        return super()._step(tensordict)
+
+
+class GymnasiumVectorEnv(gymnasium.vector.SyncVectorEnv):
+    """``gymnasium.make_vec``'s env for our ids: gymnasium's ``SyncVectorEnv`` of
+    ``GymnasiumEnv``, checking every sub-env's action before any steps."""
+
+    def __init__(self, num_envs: int = 1, **kwargs) -> None:
+        kwargs.pop("max_episode_steps", None)
+        super().__init__([lambda: GymnasiumEnv(**kwargs) for _ in range(num_envs)])
+
+    def step(self, actions):
+        check_batch_actions(actions)
+        return super().step(actions)
+
+
 def make_batched_env(task: str, num_envs: int, *, seed: int = 0, **kwargs) -> SerialEnv:
     """``num_envs`` ``make_env`` envs side by side in a TorchRL ``SerialEnv`` (batch size
-    ``[num_envs]``); sub-env ``i`` is seeded ``seed + i``. ``kwargs`` go to ``make_env``."""
+    ``[num_envs]``; every action checked before any sub-env steps); sub-env ``i`` is seeded
+    ``seed + i``. ``kwargs`` go to ``make_env``."""
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    return SerialEnv(num_envs, [lambda i=i: make_env(task, seed=seed + i, **kwargs)
-                                for i in range(num_envs)])
+    return CheckedSerialEnv(num_envs, [lambda i=i: make_env(task, seed=seed + i, **kwargs)
+                                       for i in range(num_envs)])
 
 
 def set_next_configs(env, configs: list) -> None:
@@ -218,6 +270,7 @@ class SimulatedOperator:
             composer_env_of(env), settings or reshil_envs.OperatorSettings(), seed=seed)
 
     def reset(self) -> None:
+        self.episode_start_state = self._operator.random_state.get_state()  # as the env's
         self._operator.reset()
 
     @property
@@ -330,12 +383,19 @@ class ResidualRunner:
 
         from reshil.networks import make_residual_actor
 
+        from reshil import files
+        from reshil.base_policy import check_state_dict
+
         path = pathlib.Path(run_dir) / "policy.pt"
         if not path.is_file():
             raise FileNotFoundError(f"{run_dir} holds no policy.pt (is it a training run?)")
-        saved = torch.load(path, weights_only=True, map_location="cpu")
-        if saved.get("format") != "reshil-residual-1":
+        saved = files.load_weights(path, what="run policy")
+        if not isinstance(saved, dict) or saved.get("format") != "reshil-residual-1":
             raise ValueError(f"{path} is not a reshil residual policy")
+        for name, kind in (("task", str), ("observation_dim", int), ("action_dim", int),
+                           ("hidden_sizes", list), ("actor", dict)):
+            if not isinstance(saved.get(name), kind):
+                raise ValueError(f"{path}: {name!r} is missing or not a {kind.__name__}")
         if saved["task"] != task:
             raise ValueError(f"{run_dir} was trained on {saved['task']!r}, not {task!r}")
         if saved.get("actor_kind") == "gaussian" or saved.get("base_checkpoint") is None:
@@ -347,10 +407,15 @@ class ResidualRunner:
             self.actor = make_gaussian_actor(saved["observation_dim"], saved["action_dim"],
                                              hidden=saved["hidden_sizes"])
         else:
+            if not isinstance(saved["base_checkpoint"], str) or \
+                    not isinstance(saved.get("residual_scale"), (int, float)):
+                raise ValueError(f"{path}: 'base_checkpoint' and 'residual_scale' must be a "
+                                 "path and a number")
             self.base = BasePolicyRunner(saved["base_checkpoint"], env, task=task)
             self.actor = make_residual_actor(saved["observation_dim"], saved["action_dim"],
                                              hidden=saved["hidden_sizes"],
                                              scale=saved["residual_scale"])
+        check_state_dict(self.actor, saved["actor"], path)
         self.actor.load_state_dict(saved["actor"])
         self.actor.eval()
         self._keys = observation_keys(env)
@@ -541,6 +606,7 @@ def summarise(results: list, **context) -> dict:
 
 __all__ = ["ComposerEnv", "GymnasiumEnv", "INFO_KEYS", "OBSERVATION_KEY", "POLICY_NAMES",
            "SimulatedOperator", "check_task_name", "collect_demonstrations", "composer_env_of",
-           "demonstration_configs", "evaluation_configs", "flatten_observation", "evaluate",
+           "demonstration_configs", "evaluation_configs", "evaluation_generators",
+           "flatten_observation", "evaluate",
            "load", "make_batched_env", "make_env", "make_policy", "observation_keys",
            "set_next_config", "set_next_configs", "summarise", "task_names", "workspace"]

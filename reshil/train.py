@@ -27,11 +27,11 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
+import io
 import os
 import pathlib
 import random
-import shutil
+import re
 import time
 from typing import Callable
 
@@ -40,13 +40,12 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl.objectives import SoftUpdate
 
 import reshil
-from reshil import keys
+from reshil import files, keys
 from reshil.buffers import PairedReplayBuffer
 from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
 from reshil.nstep import NStepStream
@@ -209,7 +208,11 @@ class Setup:
       buffers: the paired replay buffers, demo buffer already filled.
       shaper: the intervention-aware reward shaping.
       n_step: n-step returns after shaping (``reshil.nstep``), or None for TD(0).
-      random_states: numpy generators outside torch (env, operator) a checkpoint saves.
+      random_states: numpy generators outside torch (env, operator, evaluation sub-envs)
+        a checkpoint saves.
+      episode_start: the states of the collection env's generators (``random_states``
+        names) at the start of its running episode; with that episode's actions, a
+        checkpoint replays it on resume, so a resumed run continues exactly (sync mode).
       policy_file: what ``policy.pt`` holds besides the actor weights (base checkpoint,
         sizes), so ``reshil eval --policy run:DIR`` can rebuild the policy.
     """
@@ -228,12 +231,25 @@ class Setup:
     device: torch.device = torch.device("cpu")
     n_step: NStepStream | None = None
     make_env: Callable[[], EnvBase] | None = None
+    episode_start: Callable[[], dict[str, tuple]] | None = None
 
-    def held_rows(self) -> TensorDictBase | None:
-        """What the storing stages hold back right now, in the stored layout (windows cut
-        here): saved with a checkpoint."""
-        held = self.shaper.pending()
-        return held if self.n_step is None else self.n_step.pending(held)
+    def stream_state(self) -> tuple[dict, dict[str, TensorDictBase]]:
+        """What the storing stages (shaping, n-step) hold: their flags, and their held-back
+        rows by name (``shaper-ENV``, ``n_step``), saved with a checkpoint."""
+        shaper = self.shaper.get_state()
+        held = {f"shaper-{env}": rows for env, rows in shaper["held"].items() if rows.shape[0]}
+        n_step = None if self.n_step is None else self.n_step.get_state()
+        if n_step is not None and n_step.shape[0]:
+            held["n_step"] = n_step
+        return {"previous": shaper["previous"], "onsets": shaper["onsets"]}, held
+
+    def set_stream_state(self, flags: dict, held: dict[str, TensorDictBase]) -> None:
+        self.shaper.set_state({"previous": flags["previous"], "onsets": flags["onsets"],
+                               "held": {int(name.removeprefix("shaper-")): rows
+                                        for name, rows in held.items()
+                                        if name.startswith("shaper-")}})
+        if self.n_step is not None:
+            self.n_step.set_state(held.get("n_step"))
 
     def flush(self) -> TensorDictBase | None:
         """Releases what the storing stages hold (the stream has ended)."""
@@ -342,6 +358,10 @@ def _random_state_from_tensors(state: np.random.RandomState, saved: dict) -> Non
                      saved["position"], saved["has_gauss"], saved["cached"]))
 
 
+CHECKPOINT_NAME = re.compile(r"^transitions-\d{8}$")  # what _checkpoint names them
+LOCK_FILE = "train.lock"
+
+
 class RunFolder:
     """The files of one run (see the module docstring)."""
 
@@ -349,85 +369,152 @@ class RunFolder:
         self.path = pathlib.Path(path)
         self.checkpoints = self.path / "checkpoints"
         self.metrics = self.path / "metrics.csv"
+        self._lock = None
+
+    def holds_run(self) -> bool:
+        """Whether the folder holds a run of ours (its config.json names a recipe)."""
+        try:
+            self.read_config()
+        except (OSError, ValueError):
+            return False
+        return True
+
+    def lock(self) -> None:
+        """Takes the folder for this process: a second process training into the same
+        folder would interleave checkpoints. The lock goes with the process (a killed
+        run's lock is free again)."""
+        import fcntl
+
+        self.path.mkdir(parents=True, exist_ok=True)
+        handle = (self.path / LOCK_FILE).open("a")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.close()
+            raise FileExistsError(f"{self.path} is in use by another reshil train "
+                                  "process") from None
+        self._lock = handle
+
+    def unlock(self) -> None:
+        if self._lock is not None:
+            (self.path / LOCK_FILE).unlink(missing_ok=True)
+            self._lock.close()
+            self._lock = None
+
+    def clean(self) -> list[pathlib.Path]:
+        """Removes what a crash left: staging files and folders of any process, and every
+        checkpoint folder but the latest (one half-deleted, or never pointed at)."""
+        removed = files.remove_staging(self.path) + files.remove_staging(self.checkpoints)
+        latest = self.latest_checkpoint()
+        if self.checkpoints.is_dir():
+            for child in self.checkpoints.iterdir():
+                if child.is_dir() and child != latest:
+                    files.remove(child)
+                    removed.append(child)
+        return removed
 
     def write_config(self, recipe: str, config: TrainConfig, extra: dict) -> None:
         self.path.mkdir(parents=True, exist_ok=True)
         payload = {"recipe": recipe, "config": config.to_dict(), **extra,
                    "libraries": reshil.library_versions()}
-        _atomic_write_text(self.path / "config.json", json.dumps(payload, indent=2))
+        files.atomic_write_json(self.path / "config.json", payload)
 
     def read_config(self) -> dict:
         file = self.path / "config.json"
         if not file.is_file():
             raise FileNotFoundError(f"{self.path} is not a run folder: no config.json")
-        return json.loads(file.read_text())
+        saved = files.read_json(file, what="a run's config")
+        if not isinstance(saved, dict) or not isinstance(saved.get("recipe"), str) or \
+                not isinstance(saved.get("config"), dict):
+            raise files.DataFileError(f"{file} is not a reshil run config (it needs 'recipe' "
+                                      "and 'config')")
+        return saved
 
     def read_metrics(self) -> list[dict]:
         if not self.metrics.is_file():
             return []
-        with self.metrics.open() as handle:
-            return [{name: _number(value) for name, value in row.items()}
-                    for row in csv.DictReader(handle)]
+        try:
+            with self.metrics.open(newline="") as handle:
+                reader = csv.DictReader(handle)
+                if reader.fieldnames is None or "transitions" not in reader.fieldnames:
+                    raise files.DataFileError(f"{self.metrics} has no 'transitions' column")
+                rows = [{name: _number(value) for name, value in row.items()}
+                        for row in reader]
+        except (UnicodeDecodeError, csv.Error) as error:
+            raise files.DataFileError(f"{self.metrics} is not a readable CSV: {error}") from None
+        for number, row in enumerate(rows, start=2):
+            if not isinstance(row.get("transitions"), int) or None in row:
+                raise files.DataFileError(f"{self.metrics}, line {number}: not a metrics row")
+        return rows
 
     def write_metrics(self, rows: list[dict]) -> None:
-        staging = self.metrics.with_name(f".{self.metrics.name}.tmp")
-        with staging.open("w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=METRIC_COLUMNS)
-            writer.writeheader()
-            for row in rows:
-                writer.writerow({name: "" if row.get(name) is None else row[name]
-                                 for name in METRIC_COLUMNS})
-        os.replace(staging, self.metrics)
+        text = io.StringIO(newline="")
+        writer = csv.DictWriter(text, fieldnames=METRIC_COLUMNS, lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({name: "" if row.get(name) is None else row[name]
+                             for name in METRIC_COLUMNS})
+        files.atomic_write_text(self.metrics, text.getvalue())
 
     def write_timing(self, counters: Counters, wall_s: float) -> None:
         """timing.json: the run's ``wall_s`` seconds so far, split by phase."""
         phases = {name: round(getattr(counters, f"{name}_s"), 1)
                   for name in ("collect", "update", "evaluate", "checkpoint")}
         other = wall_s - sum(phases.values())
-        _atomic_write_text(self.path / "timing.json", json.dumps(
-            {"transitions": counters.transitions, "wall_s": round(wall_s, 1),
-             **{f"{name}_s": value for name, value in phases.items()},
-             "other_s": round(max(other, 0.0), 1)}, indent=2))
+        files.atomic_write_json(self.path / "timing.json", {
+            "transitions": counters.transitions, "wall_s": round(wall_s, 1),
+            **{f"{name}_s": value for name, value in phases.items()},
+            "other_s": round(max(other, 0.0), 1)})
 
     def latest_checkpoint(self) -> pathlib.Path | None:
         pointer = self.checkpoints / "LATEST"
         if not pointer.is_file():
             return None
-        return self.checkpoints / pointer.read_text().strip()
+        name = pointer.read_text(errors="replace").strip()
+        if not CHECKPOINT_NAME.match(name):  # never a path out of checkpoints/
+            raise files.DataFileError(f"{pointer} names {name[:80]!r}, not a checkpoint of "
+                                      "ours (transitions-NNNNNNNN)")
+        return self.checkpoints / name
 
     def save_checkpoint(self, name: str, state: dict, buffers: PairedReplayBuffer,
-                        held: TensorDictBase | None) -> pathlib.Path:
-        """Writes everything to ``checkpoints/NAME`` and then points ``LATEST`` at it: a
-        crash while writing leaves the previous checkpoint the latest, intact."""
+                        held: dict[str, TensorDictBase]) -> pathlib.Path:
+        """Writes everything to ``checkpoints/NAME`` with a manifest of every file, then
+        points ``LATEST`` at it: a crash while writing leaves the previous checkpoint the
+        latest, intact, and the next start removes the rest (``clean``)."""
         target = self.checkpoints / name
-        staging = self.checkpoints / f".{name}.tmp-{os.getpid()}"
-        shutil.rmtree(staging, ignore_errors=True)
+        staging = files.staging_path(target)
+        files.remove(staging)
         staging.mkdir(parents=True)
         buffers.dumps(staging / "buffers")
-        if held is not None:
-            held.memmap_(staging / "held")
+        for part, rows in held.items():
+            files.save_memmap(rows, staging / "held" / part)
         torch.save(state, staging / "state.pt")
+        files.write_manifest(staging)
         previous = self.latest_checkpoint()
-        shutil.rmtree(target, ignore_errors=True)
+        files.remove(target)
         os.replace(staging, target)
-        _atomic_write_text(self.checkpoints / "LATEST", name)
+        files.atomic_write_text(self.checkpoints / "LATEST", name)
         if previous is not None and previous != target:
-            shutil.rmtree(previous, ignore_errors=True)
+            files.remove(previous)
         return target
 
     def load_checkpoint(self) -> tuple[dict, pathlib.Path]:
         folder = self.latest_checkpoint()
-        if folder is None or not (folder / "state.pt").is_file():
+        if folder is None or not folder.is_dir():
             raise FileNotFoundError(f"{self.path} holds no complete checkpoint to resume from")
-        state = torch.load(folder / "state.pt", weights_only=True, map_location="cpu")
-        if state.get("format") != STATE_FORMAT:
-            raise ValueError(f"{folder} is not a reshil training checkpoint")
+        if (folder / files.MANIFEST).is_file():
+            files.verify_manifest(folder)
+        state = files.load_weights(folder / "state.pt", what="training checkpoint")
+        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+            raise files.DataFileError(f"{folder / 'state.pt'} is not a reshil training "
+                                      "checkpoint")
+        for key in ("counters", "policy", "learner", "rng"):
+            if not isinstance(state.get(key), dict):
+                raise files.DataFileError(f"{folder / 'state.pt'}: {key!r} is missing")
         return state, folder
 
     def write_policy(self, policy: dict) -> None:
-        staging = self.path / f".policy.pt.tmp-{os.getpid()}"
-        torch.save(policy, staging)
-        os.replace(staging, self.path / "policy.pt")
+        files.atomic_torch_save(policy, self.path / "policy.pt")
 
     def plot(self, rows: list[dict], *, title: str) -> list[pathlib.Path]:
         """Success rate and intervention ratio against simulated minutes."""
@@ -453,16 +540,12 @@ class RunFolder:
             axes.legend(loc="best", fontsize=8)
             figure.tight_layout()
             path = self.path / f"{column.removesuffix('_window')}.png"
-            figure.savefig(path, dpi=120)
+            staging = files.staging_path(path)
+            figure.savefig(staging, dpi=120, format="png")
+            os.replace(staging, path)
             pyplot.close(figure)
             paths.append(path)
         return paths
-
-
-def _atomic_write_text(path: pathlib.Path, text: str) -> None:
-    staging = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    staging.write_text(text)
-    os.replace(staging, path)
 
 
 def _number(value: str):
@@ -519,22 +602,113 @@ def _mean_terms(terms: list[dict]) -> dict:
                    else None) for name in LOSS_TERMS}
 
 
+class Collection:
+    """Sync mode's collection: the exploration policy steps the collection env with
+    TorchRL's ``step_and_maybe_reset``, ``frames`` transitions a batch, and the running
+    episode's actions are kept.
+
+    Why not TorchRL's ``Collector``: it always starts with a reset, and a resumed run must
+    continue the episode that was running at its checkpoint. ``start(replay)`` rebuilds
+    that episode instead: the env's and the operator's generators set back to the
+    episode's start, a reset, and the saved actions stepped again (the physics, the base
+    policy's chunks and the operator are deterministic given those). The generators must
+    then be where the checkpoint saved them, or the resume stops with an error.
+    """
+
+    def __init__(self, setup: Setup) -> None:
+        self.setup = setup
+        self.actions: list[torch.Tensor] = []
+        self.carrier: TensorDictBase | None = None
+
+    def start(self, replay: dict | None = None, expected: dict | None = None) -> None:
+        env = self.setup.env
+        with torch.no_grad():
+            if replay is None:
+                self.carrier = env.reset()
+                return
+            for name, saved in replay["start"].items():
+                _random_state_from_tensors(self.setup.random_states[name], saved)
+            torch_state = torch.get_rng_state()
+            self.carrier = env.reset()
+            for action in replay["actions"]:
+                self.carrier.set(keys.ACTION, action.clone())
+                out, self.carrier = env.step_and_maybe_reset(self.carrier)
+                self.actions.append(action.clone())
+                if out.get(("next", keys.DONE)).any():
+                    raise RuntimeError("resume: the replayed episode ended before the "
+                                       "checkpoint did; the run cannot continue exactly")
+            torch.set_rng_state(torch_state)
+        for name in replay["start"]:
+            now = _random_state_to_tensors(self.setup.random_states[name])
+            if not torch.equal(now["key"], expected[name]["key"]) or \
+                    now["position"] != expected[name]["position"]:
+                raise RuntimeError(f"resume: replaying the running episode did not bring the "
+                                   f"{name} generator back to its checkpoint (another "
+                                   "library version or thread count?); the run cannot "
+                                   "continue exactly")
+
+    def batch(self, frames: int) -> TensorDictBase:
+        """The next ``frames`` transitions, ``[frames]``."""
+        env, steps = self.setup.env, []
+        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+            for _ in range(frames):
+                carrier = self.setup.policy(self.carrier.to(self.setup.device)).to("cpu")
+                self.actions.append(carrier.get(keys.ACTION).clone())
+                out, self.carrier = env.step_and_maybe_reset(carrier)
+                if out.get(("next", keys.DONE)).any():
+                    self.actions.clear()
+                steps.append(out)
+        return torch.stack(steps)
+
+    def state(self) -> dict | None:
+        """The running episode: its generators' start states and its actions so far (None
+        before the first reset)."""
+        if self.carrier is None:
+            return None
+        start = self.setup.episode_start()
+        shape = self.setup.env.full_action_spec[keys.ACTION].shape
+        return {"start": {name: _random_state_to_tensors(_generator(state))
+                          for name, state in start.items()},
+                "actions": torch.stack(self.actions) if self.actions
+                else torch.zeros(0, *shape)}
+
+
+def _generator(state: tuple) -> np.random.RandomState:
+    generator = np.random.RandomState()
+    generator.set_state(state)
+    return generator
+
+
 def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
           recipe: str, resume: bool = False, logger=None,
           progress: bool = True) -> list[dict]:
     """Runs (or resumes) a training run into ``run_dir``; returns the metric rows."""
+    folder = RunFolder(run_dir)
+    folder.lock()
+    try:
+        folder.clean()  # what a crash left: staging files, checkpoints not pointed at
+        if setup.learner is None:
+            return _evaluate_frozen(setup, config, folder, recipe=recipe, logger=logger)
+        return _train(setup, config, folder, recipe=recipe, resume=resume, logger=logger,
+                      progress=progress)
+    finally:
+        folder.unlock()
+
+
+def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
+           resume: bool, logger, progress: bool) -> list[dict]:
     from tqdm import tqdm
 
-    folder = RunFolder(run_dir)
-    if setup.learner is None:
-        return _evaluate_frozen(setup, config, folder, recipe=recipe, logger=logger)
     budget = config.budget_transitions()
     eval_every = config.eval_every_transitions()
-    counters, rows = Counters(), []
-    if resume:
-        counters, rows = _restore(setup, folder)
-    else:
+    counters, rows, replay = Counters(), [], None
+    if resume and folder.latest_checkpoint() is not None:
+        counters, rows, replay = _restore(setup, folder)
+    else:  # a new run, or one stopped before its first checkpoint: from the start
         folder.write_config(recipe, config, {"policy_file": setup.policy_file})
+    if logger is not None:
+        drop_logged_after(folder.path / "logs", counters.transitions if rows else -1)
+    collection = Collection(setup) if setup.env is not None else None  # None: async
     started = time.perf_counter() - counters.wall_s
     terms: list[dict] = []
     live = {"success": "-"}  # the progress bar's: last evaluation, and this window's ratio
@@ -567,7 +741,7 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
                 if value is not None:
                     logger.log_scalar(name, value, step=counters.transitions)
         clock = time.perf_counter()
-        _checkpoint(setup, folder, counters)
+        _checkpoint(setup, folder, counters, collection)
         counters.checkpoint_s += time.perf_counter() - clock
         folder.write_timing(counters, time.perf_counter() - started)
         live["success"] = f"{row['success_rate']:.0%}"
@@ -609,31 +783,20 @@ def train(setup: Setup, config: TrainConfig, run_dir: str | pathlib.Path, *,
     if remaining > 0 and config.is_async():
         report = _collect_and_learn_async(setup, config, remaining, store, update, counters,
                                           rows, evaluate_log_checkpoint)
-        _atomic_write_text(folder.path / "actor.json", json.dumps(report, indent=2))
+        files.atomic_write_json(folder.path / "actor.json", report)
     elif remaining > 0:
-        collector = Collector(setup.env, setup.policy,
-                              frames_per_batch=min(config.frames_per_batch, remaining),
-                              total_frames=remaining, policy_device=setup.device,
-                              env_device="cpu", storing_device="cpu",
-                              # the policy is feed-forward: it needs no InitTracker
-                              auto_register_policy_transforms=False)
-        clock = time.perf_counter()
-        for batch in collector:
+        collection.start(replay, expected=replay and replay["expected"])
+        while counters.transitions < budget:
+            clock = time.perf_counter()
             # Collect, then shape and store both buffers.
-            store(batch[: budget - counters.transitions])
+            store(collection.batch(min(config.frames_per_batch, budget - counters.transitions)))
             counters.collect_s += time.perf_counter() - clock
             # Update at the update-to-data ratio once learning has started.
-            if counters.update_debt >= 1:
-                while counters.update_debt >= 1:
-                    update()
-                collector.update_policy_weights_()
+            while counters.update_debt >= 1:
+                update()
             # Evaluate, log and checkpoint at fixed intervals.
             if counters.transitions >= counters.next_eval or counters.transitions >= budget:
                 evaluate_log_checkpoint()
-            if counters.transitions >= budget:
-                break
-            clock = time.perf_counter()
-        collector.shutdown()
     # The run is over: what shaping still held back can no longer be penalised.
     held = setup.flush()
     if held is not None:
@@ -728,7 +891,9 @@ def _evaluate_frozen(setup: Setup, config: TrainConfig, folder: RunFolder, *, re
     return rows
 
 
-def _checkpoint(setup: Setup, folder: RunFolder, counters: Counters) -> None:
+def _checkpoint(setup: Setup, folder: RunFolder, counters: Counters,
+                collection: Collection | None) -> None:
+    flags, held = setup.stream_state()
     state = {
         "format": STATE_FORMAT,
         "counters": dataclasses.asdict(counters),
@@ -739,9 +904,12 @@ def _checkpoint(setup: Setup, folder: RunFolder, counters: Counters) -> None:
                 "python": random.getstate(),
                 **{name: _random_state_to_tensors(state)
                    for name, state in setup.random_states.items()}},
+        "stream": flags,
+        # sync mode: the running episode, replayed on resume (None: not started, or async)
+        "episode": None if collection is None else collection.state(),
     }
     folder.save_checkpoint(f"transitions-{counters.transitions:08d}", state, setup.buffers,
-                           setup.held_rows())
+                           held)
     folder.write_policy({**setup.policy_file, "format": POLICY_FORMAT,
                          "transitions": counters.transitions,
                          "actor": setup.actor.state_dict()})
@@ -753,20 +921,36 @@ def _global_numpy_state() -> np.random.RandomState:
     return state
 
 
-def _restore(setup: Setup, folder: RunFolder) -> tuple[Counters, list[dict]]:
-    """Networks, optimisers, targets, both buffers, counters and RNG states from the last
-    checkpoint. The episode that was running when the run stopped is cut there: its
-    transitions held back for shaping are stored as they were, and collection restarts
-    with a new episode."""
+def _restore(setup: Setup, folder: RunFolder) -> tuple[Counters, list[dict], dict | None]:
+    """Networks, optimisers, targets, both buffers, the storing stages, counters and RNG
+    states from the last checkpoint, and the running episode to replay (sync mode).
+
+    In async mode the actor process's env cannot be replayed: the episode that was running
+    is cut there, the rows the storing stages held are stored as they were, and collection
+    restarts with a new episode."""
     state, checkpoint = folder.load_checkpoint()
+    known = {field.name for field in dataclasses.fields(Counters)}
+    if not set(state["counters"]) <= known:
+        raise files.DataFileError(f"{checkpoint / 'state.pt'}: unknown counters "
+                                  f"{sorted(set(state['counters']) - known)}")
     counters = Counters(**state["counters"])  # a checkpoint older than a field: its default
-    counters.episode_taken_over = False  # the running episode was cut; a new one starts
-    setup.policy.load_state_dict(state["policy"])
-    setup.learner.load_state_dict(state["learner"])
+    try:
+        setup.policy.load_state_dict(state["policy"])
+        setup.learner.load_state_dict(state["learner"])
+    except (RuntimeError, KeyError, ValueError) as error:
+        raise files.DataFileError(f"{checkpoint / 'state.pt'}: its networks do not fit this "
+                                  f"run's ({str(error).splitlines()[0][:160]})") from None
     setup.buffers.loads(checkpoint / "buffers")
-    if (checkpoint / "held").is_dir():
-        setup.buffers.extend(TensorDict.load_memmap(checkpoint / "held").select(*STORED_KEYS))
+    held_dir = checkpoint / "held"
+    held = {part.name: files.load_memmap(part, what="rows held back for shaping")
+            for part in sorted(held_dir.iterdir())} if held_dir.is_dir() else {}
+    setup.set_stream_state(state.get("stream", {"previous": {}, "onsets": {}}), held)
     rng = state["rng"]
+    missing = [name for name in ("torch", "numpy", "python", *setup.random_states)
+               if name not in rng]
+    if missing:
+        raise files.DataFileError(f"{checkpoint / 'state.pt'}: no saved state of the "
+                                  f"{missing[0]} generator")
     torch.set_rng_state(rng["torch"])
     numpy_state = np.random.RandomState()
     _random_state_from_tensors(numpy_state, rng["numpy"])
@@ -774,8 +958,17 @@ def _restore(setup: Setup, folder: RunFolder) -> tuple[Counters, list[dict]]:
     random.setstate(_as_tuple(rng["python"]))
     for name, generator in setup.random_states.items():
         _random_state_from_tensors(generator, rng[name])
+    replay = state.get("episode")
+    if replay is not None:
+        replay = {**replay, "expected": {name: rng[name] for name in replay["start"]}}
+    if setup.env is None:  # async: the running episode is cut
+        counters.episode_taken_over = False
+        rest = setup.flush()
+        if rest is not None:
+            setup.buffers.extend(rest.select(*STORED_KEYS))
+        replay = None
     rows = [row for row in folder.read_metrics() if row["transitions"] <= counters.transitions]
-    return counters, rows
+    return counters, rows, replay
 
 
 def _as_tuple(value):
@@ -784,6 +977,35 @@ def _as_tuple(value):
 
 
 # ---------------------------------------------------------------------------- reporting
+
+def drop_logged_after(log_dir: pathlib.Path, transitions: int) -> None:
+    """Keeps, in TorchRL's CSV logger files under ``log_dir``, one row per step up to
+    ``transitions``: a resumed run logs again what it logged after its checkpoint, and the
+    logger appends (other backends keep what they have)."""
+    for path in log_dir.rglob("scalars/*.csv"):
+        kept, seen = [], set()
+        for line in path.read_text(errors="replace").splitlines():
+            try:
+                step = int(float(line.split(",", 1)[0]))
+            except ValueError:
+                continue
+            if step <= transitions and step not in seen:
+                seen.add(step)
+                kept.append(line + "\n")
+        files.atomic_write_text(path, "".join(kept))
+
+
+LOGGER_PACKAGES = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb"}
+
+
+def check_logger(kind: str) -> None:
+    """Fails before any work when the logger's backend is not installed."""
+    import importlib.util
+
+    package = LOGGER_PACKAGES.get(kind)
+    if package is not None and importlib.util.find_spec(package) is None:
+        raise ValueError(f"logger={kind} needs the {package} package: pip install {package}")
+
 
 def make_logger(kind: str, run_dir: str | pathlib.Path, recipe: str):
     """TorchRL's logger of ``kind`` (csv, tensorboard, wandb) writing under RUN_DIR/logs."""

@@ -100,7 +100,7 @@ def test_bad_checkpoints_give_clear_errors(checkpoint, tmp_path):
         base_policy.load_checkpoint(path, observation_dim=30)
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"\x00not a checkpoint" * 10)
-    with pytest.raises(ValueError, match="not a loadable weights-only checkpoint"):
+    with pytest.raises(ValueError, match="corrupt.pt is not a readable ACT checkpoint"):
         base_policy.load_checkpoint(corrupt)
     with pytest.raises(FileNotFoundError):
         base_policy.load_checkpoint(tmp_path / "missing.pt")
@@ -113,7 +113,7 @@ class _Payload:
 def test_weights_only_loading_refuses_a_pickle_payload(tmp_path):
     path = tmp_path / "payload.pt"
     torch.save({"format": base_policy.CHECKPOINT_FORMAT, "payload": _Payload()}, path)
-    with pytest.raises(ValueError, match="weights-only"):
+    with pytest.raises(ValueError, match="holds objects other than tensors.*refused"):
         base_policy.load_checkpoint(path)
 
 

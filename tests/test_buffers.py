@@ -51,7 +51,7 @@ def test_dump_and_load_round_trip_then_keep_sampling(tmp_path):
 
 
 def test_loading_a_missing_dump_is_a_clear_error(tmp_path):
-    with pytest.raises(FileNotFoundError, match="online"):
+    with pytest.raises(ValueError, match="online/buffer.json: missing"):
         PairedReplayBuffer().loads(tmp_path)
 
 

@@ -60,7 +60,7 @@ def test_eval_table_output(capsys):
     (["eval", "--task", "peg_in_hole_easy", "--policy", "greedy"],
      "unknown policy 'greedy'; valid policies: expert, random, zero"),
     (["eval", "--task", "peg_in_hole_easy", "--policy", "zero", "--episodes", "0"],
-     "--episodes must be >= 1, got 0"),
+     "argument --episodes: must be >= 1, got 0"),
 ])
 def test_bad_input_is_a_clear_error_not_a_traceback(capsys, argv, message):
     with pytest.raises(SystemExit) as exit_info:

@@ -46,12 +46,35 @@ def test_overrides_are_typed():
     assert c.lambda_bc == 0.0 and isinstance(c.lambda_bc, float) and c.operator == "none"
 
 
-def test_unknown_key_names_it_and_lists_the_valid_ones():
+def test_unknown_key_names_it_and_the_closest_ones_not_every_key():
     with pytest.raises(ValueError, match="unknown config key 'lamda_bc'") as error:
         TrainConfig.from_overrides(["lamda_bc=0"])
     assert "did you mean lambda_bc" in str(error.value)
-    for field in dataclasses.fields(TrainConfig):
-        assert field.name in str(error.value)
+    assert "--help" in str(error.value) and len(str(error.value)) < 200
+    named = [field.name for field in dataclasses.fields(TrainConfig)
+             if field.name in str(error.value).split("(")[0]]
+    assert 1 <= len(named) <= 3, named
+
+
+@pytest.mark.parametrize("item", ["utd_ratio=nan", "exploration_noise=nan", "lambda_res=nan",
+                                  "lambda_bc=nan", "lambda_int=nan", "policy_noise=nan",
+                                  "noise_clip=nan", "target_entropy_per_dim=nan",
+                                  "budget_minutes=inf", "gamma=-inf"])
+def test_non_finite_values_are_refused_by_name(item):
+    name = item.split("=")[0]
+    with pytest.raises(ValueError, match=f"^{name} must be a finite number"):
+        TrainConfig.from_overrides([item])
+
+
+@pytest.mark.parametrize("item, message", [
+    ("seed=-5", "seed must be in \\[0, 2\\*\\*32 - 1\\], got -5"),
+    ("eval_seed=4294967296", "eval_seed must be in"),
+    ("buffer_capacity=10000000000000", "buffer_capacity must be <= 10,000,000"),
+    ("hidden_sizes=99999", "hidden_sizes must be at most 4096 wide"),
+])
+def test_out_of_range_values_are_refused_by_name(item, message):
+    with pytest.raises(ValueError, match=message):
+        TrainConfig.from_overrides([item])
 
 
 @pytest.mark.parametrize("item, message", [

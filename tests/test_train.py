@@ -13,7 +13,7 @@ import torch
 
 import reshil
 import reshil_recipes
-from reshil import base_policy, cli, demos, train
+from reshil import base_policy, cli, demos, files, train
 from reshil.config import TrainConfig
 
 from conftest import TINY_ACT
@@ -86,7 +86,7 @@ def test_a_tiny_run_writes_the_run_folder(tiny, tmp_path, capsys):
 def test_an_existing_run_is_not_overwritten_silently(tiny, tmp_path, capsys):
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    (run_dir / "config.json").write_text("{}")
+    (run_dir / "config.json").write_text('{"recipe": "res_hil", "config": {}}')
     with pytest.raises(SystemExit) as stop:
         _train(capsys, "res_hil", *tiny, "--out", str(run_dir))
     assert stop.value.code == 2
@@ -98,7 +98,7 @@ def test_bad_keys_and_recipes_are_clear_cli_errors(capsys):
         _train(capsys, "res_hil", "lambda_cb=0")
     assert stop.value.code == 2
     err = capsys.readouterr().err
-    assert "unknown config key 'lambda_cb'" in err and "valid keys:" in err
+    assert "unknown config key 'lambda_cb'; did you mean lambda_bc" in err
     with pytest.raises(SystemExit):
         _train(capsys, "res_hill")
     assert "recipes: res_hil, naive_res_hil" in capsys.readouterr().err
@@ -112,46 +112,125 @@ def test_help_lists_recipes_and_keys(capsys):
     assert "lambda_bc=0.4" in out and "exploration_noise=0.05" in out
 
 
-def test_resume_continues_a_stopped_run(tiny, tmp_path, capsys, monkeypatch):
+def _without_wall_clock(rows):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+@pytest.mark.parametrize("stop_at", [0, 30])
+def test_resume_continues_a_stopped_run_exactly(stop_at, tiny, tmp_path, capsys, monkeypatch):
+    """Stopped right after a checkpoint, mid-episode, a resumed run ends with the metrics,
+    counts and buffers of the run that never stopped."""
+    code, out = _train(capsys, "res_hil", *tiny, "--out", str(tmp_path / "whole"))
+    assert code == 0, out.err
     run_dir = tmp_path / "run"
     original = train._checkpoint
 
-    def stop_after_30(setup, folder, counters):
-        original(setup, folder, counters)
-        if counters.transitions == 30:
-            raise KeyboardInterrupt  # killed right after the checkpoint at 30
+    def stop_after(setup, folder, counters, collection):
+        original(setup, folder, counters, collection)
+        if counters.transitions == stop_at:
+            raise KeyboardInterrupt  # killed right after this checkpoint
 
-    monkeypatch.setattr(train, "_checkpoint", stop_after_30)
+    monkeypatch.setattr(train, "_checkpoint", stop_after)
     with pytest.raises(KeyboardInterrupt):
         _train(capsys, "res_hil", *tiny, "--out", str(run_dir))
     monkeypatch.setattr(train, "_checkpoint", original)
     state, _ = train.RunFolder(run_dir).load_checkpoint()
-    assert state["counters"]["transitions"] == 30
+    assert state["counters"]["transitions"] == stop_at
+    if stop_at:
+        assert len(state["episode"]["actions"]) > 0  # stopped mid-episode: it is replayed
 
     code, out = _train(capsys, "--resume", str(run_dir))
     assert code == 0, out.err
-    assert [int(r["transitions"]) for r in _metrics(run_dir)] == [0, 30, 60]
+    assert _without_wall_clock(_metrics(run_dir)) == \
+        _without_wall_clock(_metrics(tmp_path / "whole"))
     state, folder = train.RunFolder(run_dir).load_checkpoint()
+    whole, whole_folder = train.RunFolder(tmp_path / "whole").load_checkpoint()
     assert state["counters"]["transitions"] == 60
-    assert state["learner"]["updates"] == 50
-    online = json.loads((folder / "buffers" / "online" / "buffer.json").read_text())["rows"]
-    held = len(train.TensorDict.load_memmap(folder / "held")) if (folder / "held").is_dir() \
-        else 0
-    assert online + held == 60  # every transition stored once, across the stop
+    assert state["learner"]["updates"] == whole["learner"]["updates"] == 50
+    for name in ("online", "demo"):
+        rows = files.load_memmap(folder / "buffers" / name / "rows", what=name)
+        expected = files.load_memmap(whole_folder / "buffers" / name / "rows", what=name)
+        assert (rows == expected).all()
+    assert sorted(p.name for p in run_dir.iterdir()) == \
+        sorted(p.name for p in (tmp_path / "whole").iterdir())  # nothing stale left
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == \
+        ["LATEST", "transitions-00000060"]
+
+
+def test_a_run_stopped_before_its_first_checkpoint_resumes_from_the_start(
+        tiny, tmp_path, capsys, monkeypatch):
+    run_dir = tmp_path / "run"
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "evaluate_actor", killed)
+    with pytest.raises(KeyboardInterrupt):
+        _train(capsys, "res_hil", *tiny, "--out", str(run_dir))
+    monkeypatch.undo()
+    assert (run_dir / "config.json").is_file() and not (run_dir / "checkpoints").exists()
+    code, out = _train(capsys, "--resume", str(run_dir))
+    assert code == 0, out.err
+    assert [int(r["transitions"]) for r in _metrics(run_dir)] == [0, 30, 60]
+
+
+def test_a_run_folder_resumes_from_any_working_directory(tiny, tmp_path, capsys,
+                                                         monkeypatch):
+    relative = [item for item in tiny if not item.startswith("base_cache=")]
+    monkeypatch.chdir(tmp_path)
+    cache = pathlib.Path(next(i for i in tiny if i.startswith("base_cache=")).split("=", 1)[1])
+    (tmp_path / "cache").symlink_to(cache)
+    code, out = _train(capsys, "res_hil", *relative, "base_cache=cache",
+                       "budget_transitions_override=30", "--out", "run")
+    assert code == 0, out.err
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
+    assert pathlib.Path(saved["base_cache"]).is_absolute()
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    code, out = _train(capsys, "--resume", str(tmp_path / "run"))
+    assert code == 0, out.err
+
+
+def test_crash_leftovers_are_removed_on_the_next_start(tiny, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    code, out = _train(capsys, "res_hil", *tiny, "budget_transitions_override=30",
+                       "--out", str(run_dir))
+    assert code == 0, out.err
+    checkpoints = run_dir / "checkpoints"
+    stale = [checkpoints / ".transitions-00000040.tmp-99999", run_dir / ".policy.pt.tmp-4242",
+             checkpoints / "transitions-00000010"]  # a staging folder, a file, a half-deleted
+    stale[0].mkdir()
+    stale[1].write_bytes(b"half")
+    (stale[2] / "buffers").mkdir(parents=True)
+    train.RunFolder(run_dir).clean()
+    assert not any(path.exists() for path in stale)
+    assert (checkpoints / "transitions-00000030" / "state.pt").is_file()
+
+
+def test_the_csv_logger_has_one_row_per_step_after_a_resume(tiny, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    code, out = _train(capsys, "res_hil", *tiny, "--out", str(run_dir))
+    assert code == 0, out.err
+    log = next((run_dir / "logs").rglob("scalars/success_rate.csv"))
+    log.write_text(log.read_text() + "60,0.5\n90,0.5\n")  # as a stop after logging leaves
+    train.drop_logged_after(run_dir / "logs", 60)
+    steps = [line.split(",")[0] for line in log.read_text().splitlines()]
+    assert steps == ["0", "30", "60"]
 
 
 def test_a_crash_while_checkpointing_keeps_the_last_good_one(tiny, tmp_path, monkeypatch):
     config = TrainConfig.from_overrides(tiny)
     setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
     folder = train.RunFolder(tmp_path)
-    train._checkpoint(setup, folder, train.Counters(transitions=10))
+    train._checkpoint(setup, folder, train.Counters(transitions=10), None)
 
     def crash(*args, **kwargs):
         raise OSError("disk full")
 
     monkeypatch.setattr(torch, "save", crash)
     with pytest.raises(OSError):
-        train._checkpoint(setup, folder, train.Counters(transitions=20))
+        train._checkpoint(setup, folder, train.Counters(transitions=20), None)
     monkeypatch.undo()
     state, checkpoint = folder.load_checkpoint()
     assert state["counters"]["transitions"] == 10 and checkpoint.name == "transitions-00000010"
