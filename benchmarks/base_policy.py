@@ -15,7 +15,6 @@ Demonstrations and checkpoints are cached under --out, so an interrupted run res
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import statistics
 import time
@@ -39,7 +38,7 @@ def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: i
     cell = cache_cell(out, task, n_demos, seed)  # the cells `reshil train` makes and reuses
     result_file = cell / "result.json"
     if result_file.is_file():
-        result = json.loads(result_file.read_text())
+        result = files.read_json(result_file, what="a cached ACT evaluation")
         if result["iterations"] != iterations:
             raise SystemExit(f"{cell} holds a base pretrained for {result['iterations']} "
                              f"iterations, not {iterations}: pass another --out")

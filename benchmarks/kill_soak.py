@@ -3,10 +3,10 @@ while it writes checkpoints), resumed after every kill, against the same run nev
 
     python benchmarks/kill_soak.py --kills 20 --out runs/kill_soak
 
-It passes when every resume finishes, the killed run's final transition and update counts,
-``metrics.csv`` (wall-clock column aside) and replay buffers equal the uninterrupted run's,
-and its folder holds nothing the uninterrupted run's does not (no staging file, no old
-checkpoint). It prints a summary and writes ``OUT/report.json``.
+It passes when all its kills land before the run ends, every resume finishes, the killed
+run's final transition and update counts, ``metrics.csv`` (wall-clock column aside) and
+replay buffers equal the uninterrupted run's, and its folder holds nothing the
+uninterrupted run's does not (no staging file, no old checkpoint). It prints a summary and writes ``OUT/report.json``.
 """
 
 from __future__ import annotations
@@ -70,12 +70,13 @@ def soak(command: list[str], resume: list[str], run: pathlib.Path, kills: int,
     kinds = {"random": 0, "during_checkpoint": 0}
     finished_early = 0
     bar = tqdm(total=kills, desc="kills", unit="kill")
-    argv = command
     while kinds["random"] + kinds["during_checkpoint"] < kills:
+        # killed before it wrote config.json, a run is started again, not resumed
+        argv = resume if (run / "config.json").is_file() else command
         process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        argv = resume
         during = rng.random() < 0.5
-        deadline = time.monotonic() + (max_wait_s if during else rng.uniform(2.0, max_wait_s))
+        # a kill during a checkpoint waits for one (up to a minute)
+        deadline = time.monotonic() + (60.0 if during else rng.uniform(1.0, max_wait_s))
         while process.poll() is None and time.monotonic() < deadline:
             if during and writing_checkpoint(run):
                 break
@@ -90,7 +91,8 @@ def soak(command: list[str], resume: list[str], run: pathlib.Path, kills: int,
         kinds["during_checkpoint" if during and writing_checkpoint(run) else "random"] += 1
         bar.update(1)
     bar.close()
-    final = subprocess.run(resume, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    final = subprocess.run(resume if (run / "config.json").is_file() else command,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     if final.returncode != 0 and finished_early == 0:
         raise SystemExit(f"the last resume failed: {final.stderr.decode()[-2000:]}")
     return {"kills": kinds, "finished_before_a_kill": finished_early}
@@ -119,11 +121,14 @@ def compare(run: pathlib.Path, reference: pathlib.Path) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--kills", type=int, default=20, help="SIGKILLs (default: 20)")
-    parser.add_argument("--budget", type=int, default=300,
-                        help="transitions of the run (default: 300, evaluated every 60)")
+    parser.add_argument("--budget", type=int, default=2400,
+                        help="transitions of the run (default: 2400, evaluated and "
+                             "checkpointed every 60)")
     parser.add_argument("--seed", type=int, default=0, help="seeds the kill moments")
-    parser.add_argument("--max-wait", type=float, default=12.0,
-                        help="longest wait before a kill, s (default: 12)")
+    parser.add_argument("--max-wait", type=float, default=20.0,
+                        help="longest wait before a random kill, s (default: 20; a resume "
+                             "takes ~10 s to reach its loop here, so some kills land while it "
+                             "starts and some while it trains)")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/kill_soak"))
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -142,7 +147,9 @@ def main() -> None:
                   random.Random(args.seed), args.max_wait)
     report.update(compare(run, reference), uninterrupted_s=round(reference_s, 1),
                   soak_s=round(time.perf_counter() - started, 1), budget=args.budget)
-    report["passed"] = (report["transitions"][0] == report["transitions"][1]
+    killed = sum(report["kills"].values())
+    report["passed"] = (killed == args.kills
+                        and report["transitions"][0] == report["transitions"][1]
                         and report["updates"][0] == report["updates"][1]
                         and report["metrics_equal"] and report["buffers_equal"]
                         and not report["stale"] and not report["missing"])

@@ -86,6 +86,7 @@ def resolve_base(config: TrainConfig, *, progress: bool = True
                  ) -> tuple[pathlib.Path, pathlib.Path]:
     """(base checkpoint, demo dataset) for a run: given, or made and cached. What is given
     is checked before anything is collected or pretrained."""
+    tasks.check_task_name(config.task)
     if config.base_checkpoint:
         base_policy.load_checkpoint(config.base_checkpoint, task=config.task)
     if config.demos and not config.base_checkpoint:

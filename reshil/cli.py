@@ -152,9 +152,7 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from reshil import base_policy, demos
-
-    from reshil import files, tasks
+    from reshil import base_policy, demos, files, tasks
 
     tasks.check_task_name(args.task)
     files.check_output_file(args.out)  # before minutes of training
@@ -221,15 +219,21 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if folder.holds_run() and not args.overwrite:
             raise FileExistsError(f"{run_dir} holds a run; continue it with --resume {run_dir}, "
                                   "or pass --overwrite or another --out")
-        if run_dir.is_dir() and any(run_dir.iterdir()) and not folder.holds_run():
+        if folder.holds_foreign_files():
             raise FileExistsError(f"{run_dir} holds files that are not a reshil run; give "
                                   "another --out (--overwrite replaces only a run)")
     train.check_logger(config.logger)
     torch.set_num_threads(config.threads)  # the env and the learner share the cores
-    setup = module.build(config, progress=not args.quiet)
-    if not args.resume and args.overwrite and folder.holds_run():
-        # only now: everything the new run needs (its base, demonstrations, logger) is there
-        files.remove(run_dir)
+    replace = not args.resume and args.overwrite and folder.holds_run()
+    if replace:
+        folder.lock()  # a run another process is training is never replaced
+    try:
+        setup = module.build(config, progress=not args.quiet)
+        if replace:
+            # only now: everything the new run needs (its base, demonstrations) is there
+            files.remove(run_dir)
+    finally:
+        folder.unlock()
     logger = train.make_logger(config.logger, run_dir, recipe)
     rows = train.train(setup, config, run_dir, recipe=recipe, resume=bool(args.resume),
                        logger=logger, progress=not args.quiet)

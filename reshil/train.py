@@ -379,6 +379,14 @@ class RunFolder:
             return False
         return True
 
+    def holds_foreign_files(self) -> bool:
+        """Whether the folder holds anything but a run of ours, its lock and a crash's
+        staging files: such a folder is never trained into or removed."""
+        if not self.path.is_dir() or self.holds_run():
+            return False
+        return any(child.name != LOCK_FILE and not files.is_staging(child)
+                   for child in self.path.iterdir())
+
     def lock(self) -> None:
         """Takes the folder for this process: a second process training into the same
         folder would interleave checkpoints. The lock goes with the process (a killed
@@ -436,15 +444,24 @@ class RunFolder:
         try:
             with self.metrics.open(newline="") as handle:
                 reader = csv.DictReader(handle)
-                if reader.fieldnames is None or "transitions" not in reader.fieldnames:
-                    raise files.DataFileError(f"{self.metrics} has no 'transitions' column")
-                rows = [{name: _number(value) for name, value in row.items()}
-                        for row in reader]
+                # an older run may lack columns added since, never have others
+                if reader.fieldnames is None or "transitions" not in reader.fieldnames or \
+                        not set(reader.fieldnames) <= set(METRIC_COLUMNS):
+                    raise files.DataFileError(f"{self.metrics}: its header is not reshil's "
+                                              "metric columns (truncated or altered)")
+                raw = list(reader)
         except (UnicodeDecodeError, csv.Error) as error:
             raise files.DataFileError(f"{self.metrics} is not a readable CSV: {error}") from None
-        for number, row in enumerate(rows, start=2):
-            if not isinstance(row.get("transitions"), int) or None in row:
-                raise files.DataFileError(f"{self.metrics}, line {number}: not a metrics row")
+        rows = []
+        for number, row in enumerate(raw, start=2):
+            parsed = {name: _number(value) for name, value in row.items()
+                      if name is not None and value is not None}
+            if None in row or len(parsed) != len(reader.fieldnames) or \
+                    not isinstance(parsed["transitions"], int) or \
+                    (rows and parsed["transitions"] <= rows[-1]["transitions"]):
+                raise files.DataFileError(f"{self.metrics}, line {number}: not a metrics row "
+                                          "(truncated or altered)")
+            rows.append(parsed)
         return rows
 
     def write_metrics(self, rows: list[dict]) -> None:
@@ -942,8 +959,13 @@ def _restore(setup: Setup, folder: RunFolder) -> tuple[Counters, list[dict], dic
                                   f"run's ({str(error).splitlines()[0][:160]})") from None
     setup.buffers.loads(checkpoint / "buffers")
     held_dir = checkpoint / "held"
-    held = {part.name: files.load_memmap(part, what="rows held back for shaping")
-            for part in sorted(held_dir.iterdir())} if held_dir.is_dir() else {}
+    if (held_dir / "meta.json").is_file():  # an older checkpoint: one memory map, cut windows
+        setup.buffers.extend(files.load_memmap(held_dir, what="rows held back for shaping")
+                             .select(*STORED_KEYS))
+        held = {}
+    else:
+        held = {part.name: files.load_memmap(part, what="rows held back for shaping")
+                for part in sorted(held_dir.iterdir())} if held_dir.is_dir() else {}
     setup.set_stream_state(state.get("stream", {"previous": {}, "onsets": {}}), held)
     rng = state["rng"]
     missing = [name for name in ("torch", "numpy", "python", *setup.random_states)
@@ -961,13 +983,17 @@ def _restore(setup: Setup, folder: RunFolder) -> tuple[Counters, list[dict], dic
     replay = state.get("episode")
     if replay is not None:
         replay = {**replay, "expected": {name: rng[name] for name in replay["start"]}}
-    if setup.env is None:  # async: the running episode is cut
+    if setup.env is None or replay is None:  # async, or an older checkpoint: cut there
         counters.episode_taken_over = False
         rest = setup.flush()
         if rest is not None:
             setup.buffers.extend(rest.select(*STORED_KEYS))
         replay = None
     rows = [row for row in folder.read_metrics() if row["transitions"] <= counters.transitions]
+    if not rows or rows[-1]["transitions"] != counters.transitions:
+        # the row of an evaluation point is written before its checkpoint
+        raise files.DataFileError(f"{folder.metrics} has no row for the checkpoint at "
+                                  f"{counters.transitions} transitions (truncated or altered)")
     return counters, rows, replay
 
 

@@ -27,7 +27,7 @@ _spec = importlib.util.spec_from_file_location("takeovers", ROOT / "benchmarks" 
 takeovers = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(takeovers)
 
-ERROR_LINE = re.compile(r"^reshil( [\w-]+)?: error: \S.*$")
+ERROR_LINE = re.compile(r"^reshil( [\w-]+)*: error: \S.*$")
 
 
 class Payload:
@@ -61,10 +61,10 @@ def _assert_refused(code, err, *, name: str | None = None) -> None:
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    path = tmp_path_factory.mktemp("demos") / "easy-1"
-    demos.collect("peg_in_hole_easy", episodes=1, seed=0, out=path)
-    return path
+def dataset(tiny):
+    """The two demonstrations the ``tiny`` run's base was pretrained on."""
+    cache = pathlib.Path(next(i for i in tiny if i.startswith("base_cache=")).split("=", 1)[1])
+    return cache / "peg_in_hole_easy" / "2demos-seed0" / "demos"
 
 
 @pytest.fixture(scope="module")
@@ -231,6 +231,7 @@ def test_every_kind_of_file_we_write_is_refused_truncated(dataset, finished_run,
         else:
             _truncate(path)
         code, err = _run_cli(argv, capsys)
+        assert code not in (0, None), f"{path} truncated, yet: {err[-500:]}"
         _assert_refused(code, err)
         assert str(path.parent.name) in err or path.name in err, (path, err)
 
@@ -251,7 +252,7 @@ def test_a_truncated_memmap_is_refused_not_zero_filled(tmp_path):
         files.load_memmap(tmp_path / "m", what="test")
     assert (tmp_path / "m" / "x.memmap").stat().st_size == 24  # not extended either
     # Without a manifest (an older reshil's file) the sizes are checked from the layout.
-    data.memmap_(tmp_path / "old")
+    TensorDict({"x": torch.arange(12.0).reshape(6, 2)}, [6]).memmap_(tmp_path / "old")
     _truncate(tmp_path / "old" / "x.memmap")
     with pytest.raises(files.DataFileError, match="48 are needed"):
         files.load_memmap(tmp_path / "old", what="test")
@@ -292,6 +293,18 @@ def test_overwrite_removes_a_run_only_once_the_new_one_can_start(finished_run, t
     if importlib.util.find_spec("wandb") is None:
         _assert_refused(code, err, name="pip install wandb")
         assert sorted(str(p.relative_to(run)) for p in run.rglob("*")) == before
+
+
+def test_a_folder_left_by_a_run_killed_before_its_config_is_trained_into(tiny, tmp_path,
+                                                                         capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / train.LOCK_FILE).touch()  # taken, then killed before config.json
+    (run / ".config.json.tmp-12345").write_text("{")
+    code, err = _run_cli(["train", "res_hil", *tiny, "budget_transitions_override=30",
+                          "--out", run, "--quiet"], capsys)
+    assert code == 0, err
+    assert not (run / ".config.json.tmp-12345").exists() and not (run / train.LOCK_FILE).exists()
 
 
 def test_options_and_key_values_in_any_order(tiny, tmp_path, capsys):
@@ -366,14 +379,20 @@ def _bad_invocations(rng: random.Random, paths: dict) -> list[list[str]]:
     def any_path():
         return str(rng.choice(bad_paths))
 
+    def bad_policy_path():  # eval reads only a run's policy.pt: its config may be bad
+        return str(rng.choice(bad_paths[:-2]))
+
     generators = [
         lambda: [rng.choice(["", "trian", "evaluate", "demo", "tasks2", "-x"])],
         lambda: ["tasks", rng.choice(["--jsn", "extra", "--json=1"])],
         lambda: ["eval", "--task", rng.choice(tasks_bad), "--policy", "zero"],
         lambda: ["eval", "--task", valid_task, "--policy", rng.choice(
-            ["expert2", "base:", "run:", f"base:{any_path()}", f"run:{any_path()}", ""])],
-        lambda: ["eval", "--task", valid_task, "--policy", "zero", rng.choice(
-            ["--episodes", "--seed"]), rng.choice(ints)],
+            ["expert2", "base:", "run:", f"base:{any_path()}", f"run:{bad_policy_path()}",
+             ""])],
+        lambda: ["eval", "--task", valid_task, "--policy", "zero", "--episodes",
+                 rng.choice(ints)],
+        lambda: ["eval", "--task", valid_task, "--policy", "zero", "--seed",
+                 rng.choice([v for v in ints if v != "0"])],
         lambda: ["eval", "--task", valid_task, "--policy", "zero", "--operator",
                  rng.choice(["human", "SIM", ""])],
         lambda: ["render", "--task", rng.choice([valid_task, *tasks_bad]), "--out",
@@ -401,7 +420,8 @@ def _bad_invocations(rng: random.Random, paths: dict) -> list[list[str]]:
         lambda: ["train", rng.choice(["res_hill", "sac", "", "RES_HIL", "x" * 200])],
         lambda: ["train", "res_hil", f"{rng.choice(keys_bad)}={rng.choice(ints)}"],
         lambda: ["train", "res_hil", f"{rng.choice(float_keys)}={rng.choice(floats)}"],
-        lambda: ["train", "res_hil", f"{rng.choice(int_keys)}={rng.choice(ints[:5])}"],
+        lambda: ["train", "res_hil", f"{rng.choice(int_keys)}={rng.choice(['-1', 'abc', '1.5'])}"],
+        lambda: ["train", "res_hil", f"{rng.choice(int_keys[1:])}=0"],
         lambda: ["train", "res_hil", f"{rng.choice(choice_keys)}={rng.choice(['x', '', 'gpu9'])}"],
         lambda: ["train", "res_hil", rng.choice(["seed", "=1", "seed:1", "hidden_sizes=a,b",
                                                  "hidden_sizes=", "hidden_sizes=0",
