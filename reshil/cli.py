@@ -287,6 +287,16 @@ def _positive(text: str) -> int:
     return value
 
 
+def _threads(text: str) -> int:
+    """An argparse type: a torch thread count (reshil.config.MAX_THREADS at most)."""
+    from reshil.config import MAX_THREADS
+
+    value = _positive(text)
+    if value > MAX_THREADS:
+        raise argparse.ArgumentTypeError(f"must be <= {MAX_THREADS}, got {value}")
+    return value
+
+
 def _integer(text: str) -> int:
     try:
         return int(text)
@@ -432,7 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
     pretrain_parser.add_argument("--hidden-dim", type=_positive, default=defaults.hidden_dim,
                                  help=f"transformer width (default: {defaults.hidden_dim})")
     pretrain_parser.add_argument("--seed", type=_seed, default=0)
-    pretrain_parser.add_argument("--threads", type=_positive, default=2,
+    pretrain_parser.add_argument("--threads", type=_threads, default=2,
                                  help="torch threads (default: 2, the machine's cores)")
     pretrain_parser.add_argument("--quiet", action="store_true", help="no progress bar")
     pretrain_parser.set_defaults(func=_cmd_pretrain)

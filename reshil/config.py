@@ -35,6 +35,7 @@ MAX_SEED = 2**32 - 1  # numpy's generators take seeds in [0, 2**32 - 1]
 # take ~8 GB; far beyond any budget here (45 simulated minutes are 18,900 transitions).
 MAX_BUFFER_CAPACITY = 10_000_000
 MAX_WIDTH = 4096  # of a hidden layer: wider does not fit a CPU learner's memory or time
+MAX_THREADS = 256  # torch threads; more only queue behind each other on any machine here
 PATH_KEYS = ("base_checkpoint", "demos", "base_cache")  # stored absolute in config.json
 
 
@@ -177,6 +178,8 @@ class TrainConfig:
         if self.buffer_capacity > MAX_BUFFER_CAPACITY:
             raise ValueError(f"buffer_capacity must be <= {MAX_BUFFER_CAPACITY:,}, got "
                              f"{self.buffer_capacity:,}")
+        if self.threads > MAX_THREADS:
+            raise ValueError(f"threads must be <= {MAX_THREADS}, got {self.threads}")
         if self.hidden_sizes and max(self.hidden_sizes) > MAX_WIDTH:
             raise ValueError(f"hidden_sizes must be at most {MAX_WIDTH} wide, got "
                              f"{self.hidden_sizes!r}")

@@ -71,6 +71,7 @@ def test_non_finite_values_are_refused_by_name(item):
     ("eval_seed=4294967296", "eval_seed must be in"),
     ("buffer_capacity=10000000000000", "buffer_capacity must be <= 10,000,000"),
     ("hidden_sizes=99999", "hidden_sizes must be at most 4096 wide"),
+    ("threads=1000", "threads must be <= 256"),
 ])
 def test_out_of_range_values_are_refused_by_name(item, message):
     with pytest.raises(ValueError, match=message):

@@ -235,6 +235,13 @@ def test_every_kind_of_file_we_write_is_refused_truncated(dataset, finished_run,
         _assert_refused(code, err)
         assert str(path.parent.name) in err or path.name in err, (path, err)
 
+    # Rows zeroed in place (the size unchanged): the checksum tells.
+    r = run_copy("r-zeroed")
+    leaf = _checkpoint_dir(r) / "buffers" / "online" / "rows" / "observation.memmap"
+    leaf.write_bytes(bytes(leaf.stat().st_size))
+    code, err = _run_cli(["train", "--resume", r], capsys)
+    _assert_refused(code, err, name="checksum differs")
+
     # A buffer.json that lies about the size.
     r = run_copy("r-lie")
     info = _checkpoint_dir(r) / "buffers" / "online" / "buffer.json"
