@@ -52,7 +52,7 @@ def make_batches(count: int, batch: int, observation_dim: int, action_dim: int) 
 class TorchRLLearner:
     def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...], *,
                  deactivate_vmap: bool = False, fused_adam: bool = True) -> None:
-        self.loss = TD3BCResidualLoss(
+        self.loss = TD3BCResidualLoss.res_hil(
             make_residual_actor(observation_dim, action_dim, hidden=hidden),
             make_critic(observation_dim, action_dim, hidden=hidden), bounds=(-1.0, 1.0),
             gamma=GAMMA, lambda_res=LAMBDA_RES, lambda_bc=LAMBDA_BC,

@@ -67,10 +67,10 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
                                 **normalise)
     critic = make_critic(observation_dim, 6, hidden=config.hidden_sizes,
                          layer_norm=config.critic_layer_norm, **normalise)
-    loss = TD3BCResidualLoss(actor, critic, bounds=(-1.0, 1.0), gamma=config.gamma,
-                             lambda_res=config.lambda_res, lambda_bc=config.lambda_bc,
-                             policy_noise=config.policy_noise,
-                             noise_clip=config.noise_clip).to(device)
+    loss = TD3BCResidualLoss.res_hil(actor, critic, bounds=(-1.0, 1.0), gamma=config.gamma,
+                                     lambda_res=config.lambda_res, lambda_bc=config.lambda_bc,
+                                     policy_noise=config.policy_noise,
+                                     noise_clip=config.noise_clip).to(device)
     actor.to(device)
 
     buffers = PairedReplayBuffer(config.buffer_capacity, demo_fraction=config.demo_fraction)

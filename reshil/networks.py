@@ -94,10 +94,12 @@ class CriticMLP(nn.Module):
 def make_residual_actor(observation_dim: int, action_dim: int, *,
                         hidden: Sequence[int] = (256, 256), scale: float = 1.0,
                         zero_init: bool = True, observation_loc: torch.Tensor | None = None,
-                        observation_scale: torch.Tensor | None = None) -> TensorDictModule:
+                        observation_scale: torch.Tensor | None = None,
+                        observation_key=keys.OBSERVATION, base_key=keys.ACTION_BASE,
+                        residual_key=keys.ACTION_RESIDUAL) -> TensorDictModule:
     """The residual actor pi_theta(o, a_base): reads ``observation`` and ``action_base``,
-    writes ``action_residual``. ``observation_loc/scale`` normalise the observation
-    (identity when omitted).
+    writes ``action_residual`` (each key renamed by its argument).
+    ``observation_loc/scale`` normalise the observation (identity when omitted).
 
     Example:
         >>> import torch
@@ -112,15 +114,18 @@ def make_residual_actor(observation_dim: int, action_dim: int, *,
         ResidualMLP(observation_dim, action_dim, hidden=hidden, scale=scale,
                     zero_init=zero_init, observation_loc=observation_loc,
                     observation_scale=observation_scale),
-        in_keys=[keys.OBSERVATION, keys.ACTION_BASE], out_keys=[keys.ACTION_RESIDUAL])
+        in_keys=[observation_key, base_key], out_keys=[residual_key])
 
 
 def make_critic(observation_dim: int, action_dim: int, *,
                 hidden: Sequence[int] = (256, 256), layer_norm: bool = False,
                 observation_loc: torch.Tensor | None = None,
                 observation_scale: torch.Tensor | None = None,
-                activation: type[nn.Module] = nn.ReLU) -> ValueOperator:
-    """Q(o, a) on the executed ``action``: writes ``state_action_value``.
+                activation: type[nn.Module] = nn.ReLU, observation_key=keys.OBSERVATION,
+                action_key=keys.ACTION,
+                value_key=keys.STATE_ACTION_VALUE) -> ValueOperator:
+    """Q(o, a) on the executed ``action``: writes ``state_action_value`` (each key renamed
+    by its argument).
 
     ``layer_norm`` adds LayerNorm after each hidden layer (RLPD-style critics, HIL-SERL);
     ``observation_loc/scale`` normalise the observation (identity when omitted).
@@ -138,7 +143,7 @@ def make_critic(observation_dim: int, action_dim: int, *,
         CriticMLP(observation_dim, action_dim, hidden=hidden, layer_norm=layer_norm,
                   observation_loc=observation_loc, observation_scale=observation_scale,
                   activation=activation),
-        in_keys=[keys.OBSERVATION, keys.ACTION])
+        in_keys=[observation_key, action_key], out_keys=[value_key])
 
 
 def make_gaussian_actor(observation_dim: int, action_dim: int, *,

@@ -11,7 +11,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import Compose, GymEnv, TransformedEnv
 from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 
-from reshil.loss import TD3BCResidualLoss, masked_bc_loss, residual_penalty
+from reshil.loss import TD3BCResidualLoss, bc_errors, residual_penalties
 from reshil.networks import ResidualMLP, make_critic, make_residual_actor
 from reshil.shaping import format_transitions
 from reshil.transforms import InterventionTransform, ResidualActionTransform
@@ -43,7 +43,7 @@ def _loss(**kwargs):
     torch.manual_seed(0)
     actor = make_residual_actor(OBS, ACT, hidden=(16,), zero_init=False)
     critic = make_critic(OBS, ACT, hidden=(16,))
-    return TD3BCResidualLoss(actor, critic, bounds=(-1.0, 1.0), **kwargs)
+    return TD3BCResidualLoss.res_hil(actor, critic, bounds=(-1.0, 1.0), **kwargs)
 
 
 def _q(loss, params, observation, action):
@@ -103,13 +103,22 @@ def test_actor_loss_matches_a_hand_computation_and_spares_the_critics():
                for p in loss.actor_network_params.values(True, True))
 
 
-def test_masked_bc_loss_on_hand_numbers():
+def test_bc_and_residual_terms_on_hand_numbers():
     residual = torch.tensor([[1.0, 0.0], [0.0, 1.0], [2.0, 2.0]])
     target = torch.tensor([[0.0, 0.0], [5.0, 5.0], [1.0, 1.0]])
     mask = torch.tensor([[True], [False], [True]])
-    assert masked_bc_loss(residual, target, mask).item() == 1.5  # (1 + 2) / 2
-    assert masked_bc_loss(residual, target, torch.zeros(3, 1, dtype=torch.bool)).item() == 0.0
-    assert residual_penalty(residual).item() == pytest.approx((1 + 1 + 8) / 3)
+    assert bc_errors(residual, target).tolist() == [1.0, 41.0, 2.0]
+    assert residual_penalties(residual).tolist() == [1.0, 1.0, 8.0]
+    loss = _loss()
+    rows = TensorDict(action_human=target, intervention=mask, batch_size=[3])  # no base: 0
+    assert loss._bc_term(rows, residual, None).item() == 1.5  # (1 + 2) / 2
+    weights = torch.tensor([2.0, 1.0, 0.5])
+    # TorchRL's weighted masked mean: weighted by the masked rows' weights
+    assert loss._bc_term(rows, residual, weights).item() == pytest.approx(
+        (2 * 1 + 0.5 * 2) / (2 + 0.5))
+    rows["intervention"] = torch.zeros(3, 1, dtype=torch.bool)
+    assert loss._bc_term(rows, residual, None).item() == 0.0
+    assert loss._bc_term(rows.exclude("action_human"), residual, None).item() == 0.0
 
 
 def test_bc_term_reads_only_human_rows():
@@ -139,7 +148,7 @@ def test_stock_td3_is_reproduced_without_base_action_and_extra_terms():
     stock_actor = TensorDictModule(copy.deepcopy(mlp), in_keys=["observation", "action_base"],
                                    out_keys=["action"])
     torch.manual_seed(1)
-    ours = TD3BCResidualLoss(residual_actor, copy.deepcopy(critic), bounds=(-1.0, 1.0),
+    ours = TD3BCResidualLoss.res_hil(residual_actor, copy.deepcopy(critic), bounds=(-1.0, 1.0),
                              lambda_res=0.0, lambda_bc=0.0)
     torch.manual_seed(1)
     stock = TD3Loss(stock_actor, copy.deepcopy(critic), bounds=(-1.0, 1.0), loss_function="l2")

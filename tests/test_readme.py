@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import pathlib
 import re
+import subprocess
+import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -18,6 +20,15 @@ def _block_after(marker: str, language: str) -> str:
 def test_loss_example_runs(capsys):
     exec(compile(_block_after("loss-example", "python"), "README.md", "exec"), {})
     assert "critic" in capsys.readouterr().out
+
+
+def test_the_td3_drop_in_example_runs_as_a_script(tmp_path):
+    script = tmp_path / "td3_drop_in.py"
+    script.write_text(_block_after("td3-drop-in-example", "python"))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=600, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.splitlines()[-1].startswith("critic loss ")
 
 
 def test_robot_example_runs(capsys):
