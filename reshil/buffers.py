@@ -1,31 +1,41 @@
 """Paired replay buffers: ``online`` (every transition) and ``demo`` (the demonstrations
-and every intervention transition), sampled in exact halves (SPEC section 4.4)."""
+and every intervention transition), sampled in exact halves."""
 
 from __future__ import annotations
 
 import pathlib
+from typing import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data import LazyTensorStorage, ReplayBuffer, Storage
 
 from reshil import files, keys
 
 
-def _buffer(capacity: int) -> ReplayBuffer:
-    return ReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=None)
+def _buffer(storage: Storage) -> ReplayBuffer:
+    return ReplayBuffer(storage=storage, batch_size=None)
 
 
 class PairedReplayBuffer:
-    """Two TorchRL replay buffers sampled ``demo_fraction`` / rest in every batch.
+    """Two TorchRL replay buffers sampled ``demo_fraction`` / rest in every batch, with the
+    interface of a TorchRL replay buffer: ``len``, ``extend``, ``sample``, a sample
+    ``transform``, any TorchRL tensor storage, ``state_dict`` / ``load_state_dict`` and
+    ``dumps`` / ``loads``.
 
     ``ReplayBufferEnsemble`` splits exactly only with ``sample_from_all`` and then returns
-    a ``[2, B/2]`` layout; with weights the split is right only on average (NOTES.md). Two
-    samples and a ``torch.cat`` give the exact split, flat, with an ``is_demo`` flag.
+    a ``[2, B/2]`` layout; with weights the split is right only on average. Two samples
+    and a ``torch.cat`` give the exact split, flat, with an ``is_demo`` flag.
 
     Args:
       capacity: rows each buffer holds (the oldest are overwritten beyond it).
       demo_fraction: share of every batch drawn from the demo buffer (the paper: 0.5).
+      intervention_key: the flag of the rows that go to the demo buffer too.
+      storage: makes each buffer's TorchRL storage from ``capacity`` (default:
+        ``LazyTensorStorage``; e.g. ``LazyMemmapStorage`` keeps the rows on disk).
+      transform: applied to every sampled batch (after ``is_demo`` is set), as a TorchRL
+        buffer's transform is.
+      batch_size: the default of ``sample()``.
 
     Example:
         >>> import torch
@@ -34,22 +44,33 @@ class PairedReplayBuffer:
         >>> rows = TensorDict(observation=torch.randn(10, 3),
         ...                   intervention=torch.arange(10).unsqueeze(-1) < 4, batch_size=[10])
         >>> buffers.extend(rows)        # 10 rows online, the 4 human rows also in demo
-        >>> len(buffers.online), len(buffers.demo)
-        (10, 4)
+        >>> len(buffers.online), len(buffers.demo), len(buffers)
+        (10, 4, 14)
         >>> buffers.sample(8)["is_demo"].sum().item()
         4
     """
 
     def __init__(self, capacity: int = 200_000, *, demo_fraction: float = 0.5,
-                 intervention_key=keys.INTERVENTION) -> None:
+                 intervention_key=keys.INTERVENTION,
+                 storage: Callable[[int], Storage] = LazyTensorStorage,
+                 transform: Callable[[TensorDictBase], TensorDictBase] | None = None,
+                 batch_size: int | None = None) -> None:
         if not 0 < demo_fraction < 1:
             raise ValueError(f"demo_fraction must be in (0, 1), got {demo_fraction}")
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.capacity = capacity
         self.demo_fraction = demo_fraction
         self.intervention_key = intervention_key
-        self.online = _buffer(capacity)
-        self.demo = _buffer(capacity)
+        self.transform = transform
+        self.batch_size = batch_size
+        self._storage = storage
+        self.online = _buffer(storage(capacity))
+        self.demo = _buffer(storage(capacity))
+
+    def __len__(self) -> int:
+        """Rows held in both buffers (a human row counts in each)."""
+        return len(self.online) + len(self.demo)
 
     def extend(self, transitions: TensorDictBase) -> None:
         """Adds collected transitions: all to ``online``, the human ones to ``demo`` too.
@@ -76,9 +97,13 @@ class PairedReplayBuffer:
                 f"{self.demo_fraction}")
         return int(demo_rows), batch_size - int(demo_rows)
 
-    def sample(self, batch_size: int) -> TensorDictBase:
+    def sample(self, batch_size: int | None = None) -> TensorDictBase:
         """A flat batch with exactly ``batch_size * demo_fraction`` demo rows first, then
-        online rows, and the per-row flag ``is_demo``."""
+        online rows, and the per-row flag ``is_demo`` (``batch_size``: the constructor's
+        when omitted)."""
+        batch_size = self.batch_size if batch_size is None else batch_size
+        if batch_size is None:
+            raise ValueError("give sample() a batch_size, or the buffer one when it is made")
         demo_rows, online_rows = self.split(batch_size)
         if len(self.demo) == 0 or len(self.online) == 0:
             raise RuntimeError(
@@ -88,7 +113,30 @@ class PairedReplayBuffer:
         online = self.online.sample(online_rows)
         demo.set(keys.IS_DEMO, torch.ones(demo_rows, 1, dtype=torch.bool))
         online.set(keys.IS_DEMO, torch.zeros(online_rows, 1, dtype=torch.bool))
-        return torch.cat([demo, online])
+        batch = torch.cat([demo, online])
+        return batch if self.transform is None else self.transform(batch)
+
+    def state_dict(self) -> dict:
+        """Both buffers' filled rows (nested dicts of tensors) and writer states: what
+        ``load_state_dict`` takes back, and what ``torch.save`` writes and
+        ``torch.load(..., weights_only=True)`` reads."""
+        # plain tensors: a memory-mapped storage's are a subclass weights_only refuses
+        return {name: {"rows": buffer.storage[:len(buffer)].apply(
+                           lambda tensor: tensor.clone().as_subclass(torch.Tensor)).to_dict()
+                       if len(buffer) else {},
+                       "size": len(buffer), "writer": buffer.writer.state_dict()}
+                for name, buffer in (("online", self.online), ("demo", self.demo))}
+
+    def load_state_dict(self, state: dict) -> None:
+        loaded = {}
+        for name in ("online", "demo"):
+            part = state[name]
+            buffer = _buffer(self._storage(self.capacity))
+            if part["size"]:
+                buffer.extend(TensorDict.from_dict(part["rows"], batch_size=[part["size"]]))
+            buffer.writer.load_state_dict(part["writer"])
+            loaded[name] = buffer
+        self.online, self.demo = loaded["online"], loaded["demo"]
 
     def dumps(self, path: str | pathlib.Path) -> None:
         """Writes the rows both buffers hold (and each writer's cursor) under ``path``.
@@ -105,40 +153,46 @@ class PairedReplayBuffer:
             rows = len(buffer)
             if rows:
                 files.save_memmap(buffer.storage[:rows], folder / "rows")
-            cursor = int(getattr(buffer.writer, "_cursor", rows))
-            files.atomic_write_json(folder / "buffer.json", {"rows": rows, "cursor": cursor})
+            # a round-robin writer's state is its cursor and write count (plain integers)
+            writer = {key: value for key, value in buffer.writer.state_dict().items()
+                      if isinstance(value, int)}
+            files.atomic_write_json(folder / "buffer.json", {"rows": rows, "writer": writer})
 
     def loads(self, path: str | pathlib.Path) -> None:
         """Reads both buffers back from ``dumps(path)``, replacing what they held; a
         missing, truncated or inconsistent file is a one-line error naming it."""
         path = pathlib.Path(path)
-        capacity = self.online.storage.max_size
+        capacity = self.capacity
         loaded = {}
         for name in ("online", "demo"):
             folder = path / name
             info = files.read_json(folder / "buffer.json", what=f"the {name} buffer's size")
-            if not isinstance(info, dict) or not all(
-                    isinstance(info.get(k), int) and not isinstance(info.get(k), bool)
-                    for k in ("rows", "cursor")):
+            if isinstance(info, dict) and "cursor" in info:  # written before the writer state
+                info = {"rows": info["rows"], "writer": {"_cursor": info["cursor"],
+                                                         "_write_count": info["rows"]}}
+            writer = info.get("writer") if isinstance(info, dict) else None
+            if not isinstance(writer, dict) or not all(
+                    isinstance(value, int) and not isinstance(value, bool)
+                    for value in (info.get("rows"), writer.get("_cursor"))):
                 raise files.DataFileError(f"{folder / 'buffer.json'} must hold integer rows "
-                                          "and cursor")
-            rows, cursor = info["rows"], info["cursor"]
+                                          "and a writer state")
+            rows, cursor = info["rows"], writer["_cursor"]
             # a round-robin writer's cursor is the row count until the buffer is full
             if not ((0 <= rows < capacity and cursor == rows)
                     or (rows == capacity and 0 <= cursor < capacity)):
                 raise files.DataFileError(f"{folder / 'buffer.json'}: rows {rows} and cursor "
                                           f"{cursor} do not fit a buffer of {capacity}")
-            buffer = _buffer(capacity)
+            buffer = _buffer(self._storage(capacity))
             if rows:
                 data = files.load_memmap(folder / "rows", what=f"the {name} replay buffer")
                 if data.batch_dims != 1 or data.shape[0] != rows:
                     raise files.DataFileError(f"{folder / 'rows'} holds {tuple(data.shape)} "
                                               f"rows, {folder / 'buffer.json'} says {rows}")
                 buffer.extend(data)
-                buffer.writer._cursor = cursor
             elif (folder / "rows").exists():
                 raise files.DataFileError(f"{folder / 'buffer.json'} says 0 rows, but "
                                           f"{folder / 'rows'} exists")
+            buffer.writer.load_state_dict(writer)
             loaded[name] = buffer
         online, demo = (loaded[name] for name in ("online", "demo"))
         if len(online) and len(demo) and \

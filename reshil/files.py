@@ -223,7 +223,7 @@ def _check_sizes(folder: pathlib.Path) -> None:
 def save_memmap(data: TensorDictBase, folder: str | pathlib.Path) -> pathlib.Path:
     """``data`` as a TensorDict memory map in ``folder`` (new), with its manifest."""
     folder = pathlib.Path(folder)
-    data.memmap_(folder)
+    data.memmap_(folder, copy_existing=True)  # rows of a memory-mapped storage are copied
     write_manifest(folder)
     return folder
 

@@ -105,3 +105,41 @@ def test_demonstrations_get_base_actions_in_episode_order():
     assert labelled["next", "action_base"].reshape(-1).tolist() == [1, 2, 3, 1, 2]
     assert bool(labelled["intervention"].all())
     assert torch.equal(labelled["action_human"], demos["action"])
+
+
+def test_the_buffer_interface_a_torchrl_user_expects(tmp_path):
+    from torchrl.data import LazyMemmapStorage
+
+    rows = TensorDict(observation=torch.arange(20.0).unsqueeze(-1),
+                      intervention=(torch.arange(20) % 4 == 0).unsqueeze(-1), batch_size=[20])
+    folders = iter(tmp_path / f"storage-{i}" for i in range(2))  # one per buffer, on disk
+    buffers = PairedReplayBuffer(
+        8, storage=lambda size: LazyMemmapStorage(size, scratch_dir=next(folders)),
+        transform=lambda batch: batch.set("seen", torch.ones(len(batch), 1)), batch_size=4)
+    buffers.extend(rows)  # 20 rows into 8: the online buffer wraps around
+    assert len(buffers.online) == 8 and len(buffers.demo) == 5 and len(buffers) == 13
+    batch = buffers.sample()
+    assert batch.shape == (4,) and batch["seen"].all() and int(batch["is_demo"].sum()) == 2
+
+    copy = PairedReplayBuffer(8)
+    copy.load_state_dict(buffers.state_dict())
+    torch.save(buffers.state_dict(), tmp_path / "buffers.pt")
+    reloaded = PairedReplayBuffer(8)
+    reloaded.load_state_dict(torch.load(tmp_path / "buffers.pt", weights_only=True))
+    for other in (copy, reloaded):
+        for name in ("online", "demo"):
+            assert (getattr(other, name)[:] == getattr(buffers, name)[:]).all()
+            assert getattr(other, name).writer.state_dict() == \
+                getattr(buffers, name).writer.state_dict()
+    # the next write lands where it would have in the original
+    more = TensorDict(observation=torch.full((1, 1), 99.0),
+                      intervention=torch.zeros(1, 1, dtype=torch.bool), batch_size=[1])
+    buffers.extend(more)
+    copy.extend(more)
+    assert (copy.online[:] == buffers.online[:]).all()
+
+    buffers.dumps(tmp_path / "dump")
+    loaded = PairedReplayBuffer(8)
+    loaded.loads(tmp_path / "dump")
+    assert (loaded.online[:] == buffers.online[:]).all()
+    assert loaded.online.writer.state_dict() == buffers.online.writer.state_dict()
