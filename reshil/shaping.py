@@ -10,7 +10,8 @@ autonomous transitions of the same episode are penalised.
 
 The penalty of a transition depends on up to ``I`` transitions after it, so it is not an env
 transform: ``InterventionRewardShaper`` holds back the last ``I`` transitions of each env
-until nothing later can change them, and is exact however the stream is cut into batches.
+until nothing later can change them, and is exact however the stream is cut into batches;
+``InterventionRewardTransform`` is it as a TorchRL replay-buffer transform.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import dataclasses
 
 import torch
 from tensordict import TensorDictBase
+from torchrl.envs import Compose, Transform
 
 from reshil import keys
 
@@ -187,6 +189,75 @@ class InterventionRewardShaper:
             previous = bool(intervention[cut - 1]) and not bool(done[cut - 1])
         self._held[env], self._previous[env], self._onsets[env] = held, previous, onsets
         return ready
+
+
+class InterventionRewardTransform(Transform):
+    """The intervention-aware reward shaping as a TorchRL replay-buffer transform, the
+    pattern of ``MultiStepTransform``: on ``extend`` its inverse writes the shaped reward
+    (``("next", "reward_shaped")``) and passes on only the rows nothing later can change,
+    holding back at most ``I`` rows per env across calls (``[T]`` for one env,
+    ``[n_envs, T]`` for several, rows released env after env). ``flush()`` gives what it
+    holds once the stream has ended; ``get_state`` / ``set_state`` carry it through a
+    checkpoint. Sampling leaves rows as they are.
+
+    TorchRL runs a ``Compose``'s inverse transforms last to first, so a
+    ``MultiStepTransform`` that should see the shaped reward goes before it:
+    ``Compose(MultiStepTransform(n, gamma, reward_keys=["reward_shaped"]),
+    InterventionRewardTransform(config))``.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, ReplayBuffer
+        >>> shaping = InterventionRewardTransform(ShapingConfig())
+        >>> buffer = ReplayBuffer(storage=LazyTensorStorage(100), transform=shaping)
+        >>> human = torch.tensor([False] * 10 + [True])
+        >>> _ = buffer.extend(TensorDict({"intervention": human.unsqueeze(-1),
+        ...     "next": TensorDict(reward=torch.zeros(11, 1),
+        ...                        done=torch.zeros(11, 1, dtype=torch.bool),
+        ...                        batch_size=[11])}, batch_size=[11]))
+        >>> len(buffer)  # the last 3 rows could still be penalised: held back
+        8
+        >>> _ = buffer.extend(shaping.flush())
+        >>> [round(r, 6) for r in buffer[7:11]["next", "reward_shaped"].reshape(-1).tolist()]
+        [-0.018, -0.03, -0.05, 0.0]
+    """
+
+    def __init__(self, config: ShapingConfig = ShapingConfig(), **keys_) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        self.shaper = InterventionRewardShaper(config, **keys_)
+        self._released: TensorDictBase | None = None  # flushed, on its way to the buffer
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict  # sampled rows are already shaped
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase | None:
+        released, self._released = self._released, None
+        if released is not None and tensordict.shape == released.shape and \
+                (tensordict.select(*released.keys(True, True)) == released).all():
+            return tensordict  # flush()'s rows (the buffer passes a copy): stored as they are
+        ready = self.shaper(tensordict)
+        if ready.shape[0] or self._feeds_another_transform():
+            return ready  # TorchRL's transforms take an empty batch
+        return None  # a buffer's extend takes None for nothing, an empty batch it refuses
+
+    def _feeds_another_transform(self) -> bool:
+        container = self.__dict__.get("_container")
+        container = container() if container is not None else None
+        return isinstance(container, Compose) and container.transforms[0] is not self
+
+    def flush(self) -> TensorDictBase | None:
+        """What is held back, shaped as the stream ends there (None if nothing): call once
+        the stream has ended and ``extend`` the buffer with it, which stores these rows as
+        they are."""
+        self._released = self.shaper.flush()
+        return self._released
+
+    def get_state(self) -> dict:
+        return self.shaper.get_state()
+
+    def set_state(self, state: dict) -> None:
+        self.shaper.set_state(state)
 
 
 def format_transitions(batch: TensorDictBase) -> TensorDictBase:

@@ -5,9 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.envs import Compose, MultiStepTransform
 
-from reshil.shaping import (InterventionRewardShaper, ShapingConfig, format_transitions,
-                            intervention_penalties)
+from reshil.shaping import (InterventionRewardShaper, InterventionRewardTransform,
+                            ShapingConfig, format_transitions, intervention_penalties)
 
 PAPER = ShapingConfig(lambda_int=0.05, rho=0.6, penalised_steps=3, penalised_onsets=2)
 
@@ -80,30 +82,73 @@ def _reference(stream):
     return stream["next", "reward"].squeeze(-1).double() - penalties
 
 
-def _shape_in_batches(stream_per_env, batch):
-    shaper = InterventionRewardShaper(PAPER)
+def _chunks(stream_per_env, batch):
     length = stream_per_env[0].shape[0]
-    out = []
     for start in range(0, length, batch):
         chunk = torch.stack([s[start:start + batch] for s in stream_per_env])
-        out.append(shaper(chunk if len(stream_per_env) > 1 else chunk[0]))
+        yield chunk if len(stream_per_env) > 1 else chunk[0]
+
+
+def _shape_in_batches(stream_per_env, batch):
+    shaper = InterventionRewardShaper(PAPER)
+    out = [shaper(chunk) for chunk in _chunks(stream_per_env, batch)]
     out.append(shaper.flush())
     return torch.cat([o for o in out if o is not None])
 
 
+def _shape_in_a_torchrl_buffer(stream_per_env, batch):
+    """The same stream through a plain TorchRL ReplayBuffer with the shaping transform."""
+    shaping = InterventionRewardTransform(PAPER)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(10_000), transform=shaping)
+    for chunk in _chunks(stream_per_env, batch):
+        buffer.extend(chunk)
+    if (rest := shaping.flush()) is not None:
+        buffer.extend(rest)
+    return buffer[:]
+
+
+@pytest.mark.parametrize("shape", [_shape_in_batches, _shape_in_a_torchrl_buffer])
 @pytest.mark.parametrize("batch", [1, 7, 64])
 @pytest.mark.parametrize("envs", [1, 2])
-def test_streaming_is_exact_for_any_batch_cut_and_several_envs(batch, envs):
+def test_streaming_is_exact_for_any_batch_cut_and_several_envs(shape, batch, envs):
     streams = [_stream(400, seed) for seed in range(envs)]
     for stream, env in zip(streams, range(envs)):
         stream.set("env", torch.full((400, 1), env))
-    shaped = _shape_in_batches(streams, batch)
+    shaped = shape(streams, batch)
     assert shaped.shape[0] == 400 * envs  # nothing lost, nothing duplicated
     for env, stream in enumerate(streams):
         rows = shaped[shaped["env"].squeeze(-1) == env]
         order = rows["step_id"].squeeze(-1).argsort()
         got = rows["next", "reward_shaped"].squeeze(-1)[order].double()
         torch.testing.assert_close(got, _reference(stream).float().double(), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("batch", [1, 5, 64])
+def test_multistep_transform_composed_after_the_shaping(batch):
+    """TorchRL's MultiStepTransform on the shaped reward: streamed through the composed
+    transforms it gives what it gives on the whole shaped stream at once."""
+    stream = _stream(300, 3)
+    stream["next", "terminated"] = stream["next", "done"].clone()
+    stream["observation"] = torch.arange(300.0).unsqueeze(-1)
+    stream["next", "observation"] = stream["observation"] + 1
+    shaping = InterventionRewardTransform(PAPER)
+    multistep = dict(n_steps=3, gamma=0.97, reward_keys=["reward_shaped"])
+    buffer = ReplayBuffer(storage=LazyTensorStorage(1000), transform=Compose(
+        MultiStepTransform(**multistep), shaping))  # inverse order: shaping, then n-step
+    for chunk in _chunks([stream], batch):
+        buffer.extend(chunk)
+    whole = stream.clone()
+    whole["next", "reward_shaped"] = _reference(stream).float().unsqueeze(-1)
+    expected = ReplayBuffer(storage=LazyTensorStorage(1000),
+                            transform=MultiStepTransform(**multistep))
+    expected.extend(whole)
+    got, want = buffer[:], expected[:]
+    # the shaping holds back its last rows until flushed, the n-step its last n: compare
+    # what both released
+    rows = min(len(got), len(want))
+    assert rows >= 300 - 3 - PAPER.penalised_steps
+    for key in (("next", "reward_shaped"), ("next", "observation"), "steps_to_next_obs"):
+        torch.testing.assert_close(got[:rows][key], want[:rows][key], rtol=0, atol=1e-6)
 
 
 def test_shaping_holds_back_at_most_i_transitions_per_env():
