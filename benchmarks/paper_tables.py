@@ -14,7 +14,7 @@ pool of ``--workers`` worker processes on this machine (one ``reshil train`` pro
 one torch thread each), or, with ``--ray ADDRESS`` (``--ray local`` starts one), to Ray
 tasks of one CPU each; the OUT folder must then be on a filesystem every node sees.
 
-Budgets are ``reshil train``'s defaults (SPEC section 5): 20 simulated minutes on
+Budgets are ``reshil train``'s defaults, the paper's: 20 simulated minutes on
 peg-in-hole easy, 45 on the other tasks; the "after 10 minutes" table reads the evaluation
 at 10 minutes of the same runs. Key=value overrides after ``--`` go to every run.
 """

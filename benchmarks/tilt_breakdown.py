@@ -26,7 +26,7 @@ from reshil import tasks
 from reshil_recipes.common import cache_cell
 
 BINS_DEG = ((0, 8), (8, 15), (15, 25))
-BLOCK = 50  # the protocol's number of evaluation configurations (SPEC section 5)
+BLOCK = 50  # the protocol's number of evaluation configurations (the paper's 50)
 
 
 def replay(task: str, checkpoint: pathlib.Path, episodes: int) -> tuple[np.ndarray, np.ndarray]:

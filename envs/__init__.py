@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import os
 
-# Headless offscreen rendering; must be set before dm_control is imported (NOTES.md).
+# Headless offscreen rendering; must be set before dm_control is imported (dm_control
+# picks its GL backend on import, and without a display GLFW fails).
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from .base import Environment, FailureReason, InsertionTask  # noqa: E402

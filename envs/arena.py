@@ -6,7 +6,7 @@ from dm_control import composer, mjcf
 
 
 # Rendering on a CPU (Mesa's llvmpipe): default visuals cost ~55 ms per 84x84 image
-# (NOTES.md). Without shadows and multisampling, with the primitives tessellated coarsely and
+# (measured on this project's 2-core machine). Without shadows and multisampling, with the primitives tessellated coarsely and
 # the table drawn as 4x4 grid cells instead of 40x40, one wrist image costs a few ms
 # (``benchmarks/env_speed.py --obs pixels`` times it); in probes that changed one setting at
 # a time, the tessellation and the table's grid were each worth about a third of it.

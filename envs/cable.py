@@ -1,7 +1,7 @@
 """Cable routing and insertion: wind a grasped cable around a post, then plug its end in.
 
-The cable is a 1-D ``flexcomp`` (MuJoCo 4 removed ``<composite>`` and the cable plugin;
-NOTES.md): a chain of vertices held at fixed spacing by edge equality constraints, pinned at
+The cable is a 1-D ``flexcomp`` (MuJoCo 4 removed ``<composite>`` and the cable
+plugin): a chain of vertices held at fixed spacing by edge equality constraints, pinned at
 one end to a clamp on the table, its other end joined (a ``connect`` equality) to a
 right-angle plug that the gripper holds. It has no bending stiffness: flex elasticity in
 1-D adds a hinge body per edge, needs the ``discrete`` integrator and runs at 0.43x the
@@ -22,7 +22,7 @@ into the socket.
 
 Randomisation ("Robot System and Tasks"): where the gripper holds the cable's end (the plug's
 offset along its axis), the initial gripper pose (position and yaw), and the post's and the
-socket's placement (the SPEC's; the paper names only the first two), within ±5 mm, as
+socket's placement (ours; the paper names only the first two), within ±5 mm, as
 fixtures on a bench are placed.
 
 State observations (world frame, metres / radians / newtons):
@@ -70,7 +70,7 @@ CABLE_LENGTH_M = 0.42
 CABLE_VERTICES = 22
 CABLE_RADIUS_M = 0.004
 CABLE_MASS_KG = 0.03
-CABLE_DAMPING = 0.02  # N s/m on each vertex slide: flexcomp has no joint damping (NOTES.md)
+CABLE_DAMPING = 0.02  # N s/m on each vertex slide: flexcomp has no joint damping
 PLUG_HALF_WIDTH_M = 0.006  # 12 mm square plug
 PLUG_TIP_M = 0.030  # tip this far below the grasp point (the plug's +z points at its tip)
 PLUG_TOP_M = -0.008
@@ -272,7 +272,7 @@ class CableRouting(InsertionTask):
         self._clamp = physics.data.ptr.flexvert_xpos[self._vertex_adr].copy()
         self._plug_end = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_EQUALITY, "plug_end")
         model.eq_data[self._plug_end, 0:3] = 0.0  # anchor on the vertex body ...
-        model.eq_data[self._plug_end, 3:6] = CABLE_EXIT  # ... and on the plug (NOTES.md)
+        model.eq_data[self._plug_end, 3:6] = CABLE_EXIT  # ... and on the plug (connect anchors are computed at qpos0)
         self._frame_pos = physics.bind(self._plug_frame).pos.copy()
         self._post_id = int(physics.bind(self._post_body).element_id)
         self._socket_id = int(physics.bind(self._socket_body).element_id)

@@ -42,7 +42,7 @@ def scaled_iterations(n_demos: int, per_demo: int = ITERATIONS_PER_DEMO) -> int:
 
 @dataclasses.dataclass(frozen=True)
 class ACTConfig:
-    """ACT size and training. The defaults are the small ACT that NOTES.md measured at ~1 ms
+    """ACT size and training. The defaults are the small ACT measured here at ~1 ms
     per inference step and ~140 ms per batch-64 iteration on one core (the class defaults,
     10.6M parameters, cost ~990 ms per iteration)."""
 

@@ -1,6 +1,6 @@
 """The training configuration: one typed schema, its validation, ``key=value`` overrides.
 
-The defaults are the paper's appendix table (SPEC section 4). What the paper leaves open
+The defaults are the paper's appendix table. What the paper leaves open
 (exploration noise, update-to-data ratio, network sizes, residual bound, when learning
 starts, how often to evaluate) is a field here with the reason for its value.
 
@@ -25,7 +25,7 @@ from typing import Any, Literal
 
 TRANSITIONS_PER_MINUTE = 420  # 7 Hz control: the paper counts its budgets in minutes
 PERSON_OPERATORS = ("keyboard", "spacemouse", "gamepad")  # a person at a device
-# SPEC section 5: 20 simulated minutes on peg-in-hole easy, 45 on every other task.
+# The paper's budgets: 20 simulated minutes on peg-in-hole easy, 45 on every other task.
 PAPER_BUDGET_MINUTES = {"peg_in_hole_easy": 20.0}
 OTHER_TASKS_BUDGET_MINUTES = 45.0
 

@@ -1,4 +1,4 @@
-"""TD3 + residual penalty + masked BC: the Res-HIL loss (SPEC section 4.5); and SAC with
+"""TD3 + residual penalty + masked BC: the Res-HIL loss; and SAC with
 HIL-SERL's target (no entropy term in the backup) for the full-policy baseline."""
 
 from __future__ import annotations

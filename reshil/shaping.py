@@ -1,4 +1,4 @@
-"""Intervention-aware reward shaping (the paper's Method, SPEC section 4.3).
+"""Intervention-aware reward shaping (the paper's Method).
 
 For each of the first ``K`` intervention segments of an episode, with onset at step ``t``
 (the first human step), the ``I`` autonomous transitions before it are penalised::

@@ -96,7 +96,7 @@ class TD3Learner:
     critic-only ones), each with its gradient-norm clip.
 
     The optimisers hold the loss's parameter lists (``convert_to_functional`` copies the
-    critics: optimising the module passed in would train nothing, NOTES.md).
+    critics: optimising the module passed in would train nothing).
     """
 
     def __init__(self, loss, config: TrainConfig) -> None:

@@ -1,4 +1,4 @@
-"""Which way imports run (SPEC section 2), and how the project installs."""
+"""Which way imports run, and how the project installs."""
 
 from __future__ import annotations
 

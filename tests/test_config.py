@@ -26,7 +26,7 @@ def test_budget_in_minutes_or_transitions():
 
 
 def test_the_default_budget_is_the_papers_for_the_task():
-    # SPEC section 5: 20 minutes on peg-in-hole easy, 45 on every other task.
+    # The paper's budgets: 20 minutes on peg-in-hole easy, 45 on every other task.
     assert TrainConfig().budget_minutes == 20.0
     assert TrainConfig(task="peg_in_hole_easy").budget_transitions() == 8400
     for task in ("peg_in_hole_hard", "vent_insertion", "cable_2cam", "cable_3cam"):
