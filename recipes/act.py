@@ -35,7 +35,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
         env=eval_env, policy=actor, actor=actor, eval_env=eval_env,
         eval_configs=tasks.evaluation_configs(eval_env, config.eval_episodes, config.eval_seed),
         set_configs=lambda configs: tasks.set_next_configs(eval_env, configs),
-        learner=None, buffers=None, shaper=None, random_states={},
+        learner=None, buffers=None, random_states={},
         policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
                      "base_demonstrations": int(base["demonstrations"])})
 

@@ -19,7 +19,8 @@ from reshil import base_policy, demos, keys, tasks
 from reshil.buffers import label_demonstrations
 from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
 from reshil.realtime import RealTimePacing
-from reshil.train import STORED_KEYS
+from reshil.shaping import InterventionRewardTransform, ShapingConfig
+from reshil.storing import STORED_KEYS
 from reshil.transforms import InterventionTransform, ResidualActionTransform, TransitionCounter
 
 
@@ -113,6 +114,13 @@ def demo_transitions(dataset: pathlib.Path, base: TensorDictBase) -> TensorDictB
     labelled.set(("next", keys.REWARD_SHAPED), labelled.get(("next", keys.REWARD)).clone())
     labelled.set(keys.STEPS_TO_NEXT_OBS, torch.ones(*labelled.shape, 1, dtype=torch.long))
     return labelled.select(*STORED_KEYS)
+
+
+def shaping(config: TrainConfig) -> InterventionRewardTransform:
+    """The intervention-aware reward shaping of ``config``, as a replay-buffer transform."""
+    return InterventionRewardTransform(ShapingConfig(
+        lambda_int=config.lambda_int, rho=config.shaping_rho,
+        penalised_steps=config.shaping_steps, penalised_onsets=config.shaping_onsets))
 
 
 def nobody(observation, proposed_action):
@@ -225,4 +233,4 @@ def _bar(total: int, desc: str, unit: str, enabled: bool):
 
 __all__ = ["CollectionEnv", "FrozenBase", "base_checkpoint", "cache_cell", "demo_dataset",
            "demo_transitions", "demonstrations", "envs", "frozen_base", "make_operator",
-           "nobody", "resolve_base"]
+           "nobody", "resolve_base", "shaping"]

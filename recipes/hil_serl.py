@@ -31,10 +31,10 @@ from reshil.buffers import PairedReplayBuffer
 from reshil.config import TrainConfig
 from reshil.loss import SACLossNoEntropyBackup
 from reshil.networks import make_critic, make_gaussian_actor
-from reshil.shaping import InterventionRewardShaper, ShapingConfig
+from reshil.storing import StoredLayout, on_extend
 from reshil.train import SACLearner, Setup, resolve_device, seed_everything
 
-from .common import demo_dataset, demo_transitions, envs
+from .common import demo_dataset, demo_transitions, envs, shaping
 
 ACTION_DIM = 6
 
@@ -74,18 +74,18 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     loss.to(device)
     actor.to(device)
 
-    buffers = PairedReplayBuffer(config.buffer_capacity, demo_fraction=config.demo_fraction)
+    # Collected batches in, stored rows out: the stored layout, then the shaping (with
+    # lambda_int 0 it only holds rows back as Res-HIL's does, so both store alike).
+    buffers = PairedReplayBuffer(config.buffer_capacity, demo_fraction=config.demo_fraction,
+                                 transform=on_extend(StoredLayout(), shaping(config)))
     buffers.extend_demos(demo_transitions(dataset, ZeroBasePolicy(ACTION_DIM)))
-    shaper = InterventionRewardShaper(ShapingConfig(
-        lambda_int=config.lambda_int, rho=config.shaping_rho,
-        penalised_steps=config.shaping_steps, penalised_onsets=config.shaping_onsets))
     # SAC explores by sampling its own distribution (the collector's RANDOM exploration).
     policy = TensorDictSequential(actor, TensorDictModule(
         nn.Identity(), in_keys=[keys.ACTION_RESIDUAL], out_keys=[keys.ACTION]))
 
     return Setup(
         **environments, policy=policy, actor=actor,
-        learner=SACLearner(loss, config), buffers=buffers, shaper=shaper, device=device,
+        learner=SACLearner(loss, config), buffers=buffers, device=device,
         policy_file={"task": config.task, "base_checkpoint": None, "actor_kind": "gaussian",
                      "base_demonstrations": None, "observation_dim": int(observation_dim),
                      "action_dim": ACTION_DIM, "hidden_sizes": list(config.hidden_sizes)})

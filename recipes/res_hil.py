@@ -20,11 +20,12 @@ from reshil.buffers import PairedReplayBuffer
 from reshil.config import TrainConfig
 from reshil.loss import TD3BCResidualLoss
 from reshil.networks import make_critic, make_residual_actor
-from reshil.nstep import NStepStream, n_step_transitions
-from reshil.shaping import InterventionRewardShaper, ShapingConfig
+from reshil.nstep import NStepTransform, n_step_transitions
+from reshil.storing import StoredLayout, on_extend
 from reshil.train import Setup, TD3Learner, resolve_device, seed_everything
 
-from .common import FrozenBase, demo_transitions, envs, frozen_base, nobody, resolve_base
+from .common import (FrozenBase, demo_transitions, envs, frozen_base, nobody, resolve_base,
+                     shaping)
 
 DEFAULTS: dict = {}  # TrainConfig's defaults are this recipe's
 
@@ -73,20 +74,19 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
                                      noise_clip=config.noise_clip).to(device)
     actor.to(device)
 
-    buffers = PairedReplayBuffer(config.buffer_capacity, demo_fraction=config.demo_fraction)
+    # A collected batch on its way into the buffers: the stored layout, the reward shaping
+    # (rows held back until no later onset can penalise them), n-step returns if asked.
+    n_step = [NStepTransform(config.n_step, config.gamma)] if config.n_step > 1 else []
+    buffers = PairedReplayBuffer(config.buffer_capacity, demo_fraction=config.demo_fraction,
+                                 transform=on_extend(StoredLayout(), shaping(config), *n_step))
     demos = demo_transitions(dataset, frozen_base(base))
     if config.n_step > 1:
         demos, _ = n_step_transitions(demos, config.n_step, config.gamma)
     buffers.extend_demos(demos)
-    shaper = InterventionRewardShaper(ShapingConfig(
-        lambda_int=config.lambda_int, rho=config.shaping_rho,
-        penalised_steps=config.shaping_steps, penalised_onsets=config.shaping_onsets))
 
     return Setup(
         **environments, policy=exploration_policy(actor, config), actor=actor,
-        learner=TD3Learner(loss, config), buffers=buffers, shaper=shaper,
-        n_step=NStepStream(config.n_step, config.gamma) if config.n_step > 1 else None,
-        device=device,
+        learner=TD3Learner(loss, config), buffers=buffers, device=device,
         policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
                      "base_demonstrations": int(base["demonstrations"]),
                      "observation_dim": int(observation_dim), "action_dim": 6,

@@ -7,21 +7,56 @@ import pathlib
 from typing import Callable
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer, Storage
+from torchrl.envs import Compose, Transform
 
-from reshil import files, keys
+from reshil import files, keys, storing
+
+
+TRANSFORM_FILE = "transform.pt"
 
 
 def _buffer(storage: Storage) -> ReplayBuffer:
     return ReplayBuffer(storage=storage, batch_size=None)
 
 
+class _OnSample(Transform):
+    """A plain callable as a buffer transform: applied to sampled batches only (TorchRL
+    wraps one the same way)."""
+
+    def __init__(self, function: Callable[[TensorDictBase], TensorDictBase]) -> None:
+        super().__init__()
+        self.function = function
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.function(tensordict)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
+
+
+def _as_transform(transform) -> Compose:
+    """What a TorchRL ``ReplayBuffer`` makes of its ``transform`` argument: a ``Compose``
+    (empty for None), a plain callable applied on sampling."""
+    if transform is None:
+        transform = Compose()
+    elif not isinstance(transform, Compose):
+        if not isinstance(transform, Transform):
+            if not callable(transform):
+                raise TypeError(f"transform must be a TorchRL Transform or a callable, got "
+                                f"{type(transform).__name__}")
+            transform = _OnSample(transform)
+        transform = Compose(transform)
+    transform.eval()
+    return transform
+
+
 class PairedReplayBuffer:
     """Two TorchRL replay buffers sampled ``demo_fraction`` / rest in every batch, with the
-    interface of a TorchRL replay buffer: ``len``, ``extend``, ``sample``, a sample
-    ``transform``, any TorchRL tensor storage, ``state_dict`` / ``load_state_dict`` and
-    ``dumps`` / ``loads``.
+    interface of a TorchRL replay buffer: ``len``, ``extend``, ``sample``, ``transform``,
+    any TorchRL tensor storage, ``state_dict`` / ``load_state_dict`` and ``dumps`` /
+    ``loads``.
 
     ``ReplayBufferEnsemble`` splits exactly only with ``sample_from_all`` and then returns
     a ``[2, B/2]`` layout; with weights the split is right only on average. Two samples
@@ -33,8 +68,13 @@ class PairedReplayBuffer:
       intervention_key: the flag of the rows that go to the demo buffer too.
       storage: makes each buffer's TorchRL storage from ``capacity`` (default:
         ``LazyTensorStorage``; e.g. ``LazyMemmapStorage`` keeps the rows on disk).
-      transform: applied to every sampled batch (after ``is_demo`` is set), as a TorchRL
-        buffer's transform is.
+      transform: a TorchRL transform, as a ``ReplayBuffer``'s: its inverse runs on every
+        ``extend`` before the rows are split (e.g. ``reshil.storing.on_extend(StoredLayout(),
+        InterventionRewardTransform(...))``: collected batches in, stored rows out), its
+        forward on every sampled batch (after ``is_demo`` is set). A plain callable is
+        applied to sampled batches only, as TorchRL does. Transforms that hold rows back
+        (``reshil.storing.StreamTransform``) release them with ``flush()``, and their held
+        rows are part of ``state_dict`` and ``dumps``.
       batch_size: the default of ``sample()``.
 
     Example:
@@ -62,7 +102,7 @@ class PairedReplayBuffer:
         self.capacity = capacity
         self.demo_fraction = demo_fraction
         self.intervention_key = intervention_key
-        self.transform = transform
+        self.transform = _as_transform(transform)
         self.batch_size = batch_size
         self._storage = storage
         self.online = _buffer(storage(capacity))
@@ -73,9 +113,21 @@ class PairedReplayBuffer:
         return len(self.online) + len(self.demo)
 
     def extend(self, transitions: TensorDictBase) -> None:
-        """Adds collected transitions: all to ``online``, the human ones to ``demo`` too.
-        An empty batch adds nothing. Rows are stored detached: a buffer holds data, not
-        autograd graphs."""
+        """Adds collected transitions, through the transform's inverse: all to ``online``,
+        the human ones to ``demo`` too. An empty batch adds nothing. Rows are stored
+        detached: a buffer holds data, not autograd graphs."""
+        if len(self.transform):
+            transitions = self.transform.inv(transitions)
+        self._store(transitions)
+
+    def flush(self) -> None:
+        """The stream has ended: stores what the transform's stages hold back (each
+        stage's rows passed through the stages after it)."""
+        self._store(storing.flush(self.transform))
+
+    def _store(self, transitions: TensorDictBase | None) -> None:
+        if transitions is None:
+            return
         transitions = transitions.detach().reshape(-1)
         if transitions.shape[0] == 0:
             return
@@ -114,32 +166,35 @@ class PairedReplayBuffer:
         demo.set(keys.IS_DEMO, torch.ones(demo_rows, 1, dtype=torch.bool))
         online.set(keys.IS_DEMO, torch.zeros(online_rows, 1, dtype=torch.bool))
         batch = torch.cat([demo, online])
-        return batch if self.transform is None else self.transform(batch)
+        return self.transform(batch) if len(self.transform) else batch
 
     def state_dict(self) -> dict:
-        """Both buffers' filled rows (nested dicts of tensors) and writer states: what
-        ``load_state_dict`` takes back, and what ``torch.save`` writes and
-        ``torch.load(..., weights_only=True)`` reads."""
-        # plain tensors: a memory-mapped storage's are a subclass weights_only refuses
-        return {name: {"rows": buffer.storage[:len(buffer)].apply(
-                           lambda tensor: tensor.clone().as_subclass(torch.Tensor)).to_dict()
-                       if len(buffer) else {},
-                       "size": len(buffer), "writer": buffer.writer.state_dict()}
-                for name, buffer in (("online", self.online), ("demo", self.demo))}
+        """Both buffers' filled rows (nested dicts of tensors) and writer states, and the
+        transform's state (the rows its stages hold back): what ``load_state_dict`` takes
+        back, and what ``torch.save`` writes and ``torch.load(..., weights_only=True)``
+        reads."""
+        state = {name: {**(storing.rows_to_state(buffer.storage[:len(buffer)]) if len(buffer)
+                           else {"size": 0, "rows": {}}),
+                        "writer": buffer.writer.state_dict()}
+                 for name, buffer in (("online", self.online), ("demo", self.demo))}
+        return {**state, "transform": self.transform.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         loaded = {}
         for name in ("online", "demo"):
             part = state[name]
             buffer = _buffer(self._storage(self.capacity))
-            if part["size"]:
-                buffer.extend(TensorDict.from_dict(part["rows"], batch_size=[part["size"]]))
+            rows = storing.rows_from_state(part)
+            if rows is not None:
+                buffer.extend(rows)
             buffer.writer.load_state_dict(part["writer"])
             loaded[name] = buffer
+        self.transform.load_state_dict(state.get("transform", {}))
         self.online, self.demo = loaded["online"], loaded["demo"]
 
     def dumps(self, path: str | pathlib.Path) -> None:
-        """Writes the rows both buffers hold (and each writer's cursor) under ``path``.
+        """Writes the rows both buffers hold (and each writer's cursor) under ``path``, and
+        the transform's state (``transform.pt``, when it has one).
 
         TorchRL's ``ReplayBuffer.dumps`` memory-maps the whole preallocated capacity (and
         refuses an empty storage); this writes only the filled rows, as TensorDict memory
@@ -157,6 +212,9 @@ class PairedReplayBuffer:
             writer = {key: value for key, value in buffer.writer.state_dict().items()
                       if isinstance(value, int)}
             files.atomic_write_json(folder / "buffer.json", {"rows": rows, "writer": writer})
+        transform = self.transform.state_dict()
+        if transform:
+            files.atomic_torch_save(transform, path / TRANSFORM_FILE)
 
     def loads(self, path: str | pathlib.Path) -> None:
         """Reads both buffers back from ``dumps(path)``, replacing what they held; a
@@ -199,7 +257,26 @@ class PairedReplayBuffer:
                 set(online[:1].keys(True, True)) != set(demo[:1].keys(True, True)):
             raise files.DataFileError(f"{path}: the online and demo buffers hold different "
                                       "keys")
+        self._load_transform_state(path / TRANSFORM_FILE)
         self.online, self.demo = online, demo
+
+    def _load_transform_state(self, file: pathlib.Path) -> None:
+        expected = self.transform.state_dict()
+        if not expected and not file.exists():
+            return  # a transform without state, as written
+        if not file.is_file():
+            raise files.DataFileError(f"{file} is missing: the buffer's transform holds rows "
+                                      "back, and their state was not written")
+        state = files.load_weights(file, what="replay-buffer transform state")
+        if not isinstance(state, dict) or set(state) != set(expected):
+            raise files.DataFileError(f"{file} holds the state of other transforms (keys "
+                                      f"{sorted(state) if isinstance(state, dict) else '?'}, "
+                                      f"this buffer's {sorted(expected)})")
+        try:
+            self.transform.load_state_dict(state)
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:
+            raise files.DataFileError(f"{file}: not a state of this buffer's transform "
+                                      f"({str(error).splitlines()[0][:160]})") from None
 
 
 def label_demonstrations(demonstrations: TensorDictBase, base_policy, *,

@@ -14,7 +14,7 @@ Stored transitions (what the replay buffers hold and ``TD3BCResidualLoss`` reads
 
 While collecting, the environment step reports what it executed under ``next``
 (``action_executed``, ``intervention``, ``action_human``, ``residual_nan``), and the policy's
-``action`` is the residual; ``format_transitions`` turns that into the stored layout.
+``action`` is the residual; ``reshil.storing.StoredLayout`` turns that into the stored layout.
 """
 
 from __future__ import annotations

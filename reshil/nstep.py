@@ -7,11 +7,19 @@ transition ``t + m - 1``; every summed reward key is summed the same way. TorchR
 estimator reads ``steps_to_next_obs`` and discounts the bootstrap by ``gamma ** m``, so the
 losses need no change.
 
-Why not TorchRL's ``MultiStep``: it works on one collector batch and cuts every window at
-the batch's end, so with 10-frame batches a fifth of the rows would get shorter returns
-depending on where the batch happened to end. ``NStepStream`` holds the last ``n - 1`` rows
-of a running episode back instead, and its output equals ``n_step_transitions`` on the whole
-stream, whatever the batch cuts.
+``NStepTransform`` is ``NStepStream`` as a replay-buffer transform. Why not TorchRL's
+``MultiStepTransform``, which holds rows back across ``extend`` calls too (the older
+``MultiStep`` post-processor cuts every window at its batch's end):
+
+- it leaves the done keys of row ``t`` as they are while ``next`` comes from
+  ``t + m - 1``, so a row whose window reaches a termination keeps ``terminated = False``
+  and TD(0) bootstraps from the terminal observation (``tests/test_nstep.py`` shows it);
+- it renames every summed reward to ``("next", "original_reward")``, so with the task's
+  and the shaped reward the second overwrites the first;
+- it has no way to release the last ``n`` rows when the stream ends.
+
+Rewards, ``next`` observations and ``steps_to_next_obs`` are the same as its own where it
+releases a row (the test checks that too).
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ import torch
 from tensordict import TensorDictBase
 
 from reshil import keys
+from reshil.storing import StreamTransform, rows_from_state, rows_to_state
 
 REWARD_KEYS = (("next", keys.REWARD), ("next", keys.REWARD_SHAPED))
 
@@ -117,3 +126,44 @@ class NStepStream:
         out = self.pending(tail)
         self._held = None
         return out
+
+
+class NStepTransform(StreamTransform):
+    """``NStepStream`` as a TorchRL replay-buffer transform: on ``extend`` it releases the
+    rows whose n-step window is complete and holds at most ``n - 1`` back (one env's
+    consecutive rows, ``[T]``); ``flush()`` releases them with their windows cut where the
+    stream ends; its ``state_dict`` carries them through a checkpoint.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, ReplayBuffer
+        >>> n_step = NStepTransform(3, 0.5, reward_keys=[("next", "reward")])
+        >>> buffer = ReplayBuffer(storage=LazyTensorStorage(10), transform=n_step)
+        >>> _ = buffer.extend(TensorDict({"observation": torch.arange(4.).unsqueeze(-1),
+        ...     "next": TensorDict(observation=torch.arange(1., 5.).unsqueeze(-1),
+        ...                        reward=torch.ones(4, 1),
+        ...                        done=torch.zeros(4, 1, dtype=torch.bool),
+        ...                        batch_size=[4])}, batch_size=[4]))
+        >>> len(buffer), buffer[:]["next", "reward"].reshape(-1).tolist()
+        (2, [1.75, 1.75])
+        >>> _ = buffer.extend(n_step.flush())
+        >>> buffer[:]["next", "reward"].reshape(-1).tolist()
+        [1.75, 1.75, 1.5, 1.0]
+    """
+
+    def __init__(self, n: int, gamma: float, *, reward_keys=REWARD_KEYS) -> None:
+        super().__init__()
+        self.stream = NStepStream(n, gamma, reward_keys=reward_keys)
+
+    def release(self, rows: TensorDictBase) -> TensorDictBase:
+        return self.stream(rows)
+
+    def release_all(self) -> TensorDictBase | None:
+        return self.stream.flush()
+
+    def get_state(self) -> dict:
+        return {"held": rows_to_state(self.stream.get_state())}
+
+    def set_state(self, state: dict) -> None:
+        self.stream.set_state(rows_from_state(state["held"]))

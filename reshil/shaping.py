@@ -20,9 +20,9 @@ import dataclasses
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import Compose, Transform
 
 from reshil import keys
+from reshil.storing import StreamTransform, rows_from_state, rows_to_state
 
 
 @dataclasses.dataclass(frozen=True)
@@ -191,19 +191,20 @@ class InterventionRewardShaper:
         return ready
 
 
-class InterventionRewardTransform(Transform):
+class InterventionRewardTransform(StreamTransform):
     """The intervention-aware reward shaping as a TorchRL replay-buffer transform, the
     pattern of ``MultiStepTransform``: on ``extend`` its inverse writes the shaped reward
     (``("next", "reward_shaped")``) and passes on only the rows nothing later can change,
     holding back at most ``I`` rows per env across calls (``[T]`` for one env,
     ``[n_envs, T]`` for several, rows released env after env). ``flush()`` gives what it
-    holds once the stream has ended; ``get_state`` / ``set_state`` carry it through a
+    holds once the stream has ended; its ``state_dict`` carries the held rows through a
     checkpoint. Sampling leaves rows as they are.
 
-    TorchRL runs a ``Compose``'s inverse transforms last to first, so a
-    ``MultiStepTransform`` that should see the shaped reward goes before it:
+    TorchRL runs a ``Compose``'s inverses last to first, so a ``MultiStepTransform`` that
+    should see the shaped reward goes before it:
     ``Compose(MultiStepTransform(n, gamma, reward_keys=["reward_shaped"]),
-    InterventionRewardTransform(config))``.
+    InterventionRewardTransform(config))`` (``reshil.storing.on_extend`` writes them in
+    the order they run).
 
     Example:
         >>> import torch
@@ -224,56 +225,22 @@ class InterventionRewardTransform(Transform):
     """
 
     def __init__(self, config: ShapingConfig = ShapingConfig(), **keys_) -> None:
-        super().__init__(in_keys=[], out_keys=[])
+        super().__init__()
         self.shaper = InterventionRewardShaper(config, **keys_)
-        self._released: TensorDictBase | None = None  # flushed, on its way to the buffer
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return tensordict  # sampled rows are already shaped
+    def release(self, rows: TensorDictBase) -> TensorDictBase:
+        return self.shaper(rows)
 
-    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase | None:
-        released, self._released = self._released, None
-        if released is not None and tensordict.shape == released.shape and \
-                (tensordict.select(*released.keys(True, True)) == released).all():
-            return tensordict  # flush()'s rows (the buffer passes a copy): stored as they are
-        ready = self.shaper(tensordict)
-        if ready.shape[0] or self._feeds_another_transform():
-            return ready  # TorchRL's transforms take an empty batch
-        return None  # a buffer's extend takes None for nothing, an empty batch it refuses
-
-    def _feeds_another_transform(self) -> bool:
-        container = self.__dict__.get("_container")
-        container = container() if container is not None else None
-        return isinstance(container, Compose) and container.transforms[0] is not self
-
-    def flush(self) -> TensorDictBase | None:
-        """What is held back, shaped as the stream ends there (None if nothing): call once
-        the stream has ended and ``extend`` the buffer with it, which stores these rows as
-        they are."""
-        self._released = self.shaper.flush()
-        return self._released
+    def release_all(self) -> TensorDictBase | None:
+        return self.shaper.flush()
 
     def get_state(self) -> dict:
-        return self.shaper.get_state()
+        state = self.shaper.get_state()
+        return {"held": {env: rows_to_state(rows) for env, rows in state["held"].items()},
+                "previous": state["previous"], "onsets": state["onsets"]}
 
     def set_state(self, state: dict) -> None:
-        self.shaper.set_state(state)
-
-
-def format_transitions(batch: TensorDictBase) -> TensorDictBase:
-    """Collected rows -> the stored layout (see ``reshil.keys``): ``action`` becomes the
-    executed action, the policy's proposal moves to ``action_residual``, and the step's
-    ``intervention``, ``action_human`` and ``residual_nan`` move to the root."""
-    out = batch.clone(False)
-    nxt = out.get("next")
-    out.set(keys.ACTION_RESIDUAL, out.get(keys.ACTION))
-    out.set(keys.ACTION, nxt.pop(keys.ACTION_EXECUTED))
-    if keys.ACTION_EXECUTED in out.keys():  # the previous step's report, carried over
-        del out[keys.ACTION_EXECUTED]
-    for key in (keys.INTERVENTION, keys.ACTION_HUMAN, keys.RESIDUAL_NAN):
-        if key in nxt.keys():
-            out.set(key, nxt.pop(key))
-    out.set(keys.STEPS_TO_NEXT_OBS, torch.ones(*out.shape, 1, dtype=torch.long))
-    return out
-
-
+        held = {int(env): rows_from_state(rows) for env, rows in state["held"].items()}
+        self.shaper.set_state({"held": {env: rows for env, rows in held.items()
+                                        if rows is not None},
+                               "previous": state["previous"], "onsets": state["onsets"]})

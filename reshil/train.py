@@ -48,20 +48,12 @@ import reshil
 from reshil import files, keys
 from reshil.buffers import PairedReplayBuffer
 from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
-from reshil.nstep import NStepStream
-from reshil.shaping import InterventionRewardShaper, format_transitions
+from reshil.storing import STORED_KEYS
 
-STATE_FORMAT = "reshil-train-1"
+# 2: the rows the buffer's transforms hold back are in the buffer's dump (transform.pt)
+STATE_FORMAT = "reshil-train-2"
 POLICY_FORMAT = "reshil-residual-1"
 CONTROL_HZ = TRANSITIONS_PER_MINUTE / 60
-
-# What both replay buffers hold (they must have the same keys to be sampled together).
-STORED_KEYS = [
-    keys.OBSERVATION, keys.ACTION, keys.ACTION_BASE, keys.ACTION_RESIDUAL, keys.ACTION_HUMAN,
-    keys.INTERVENTION, keys.STEPS_TO_NEXT_OBS,
-    ("next", keys.OBSERVATION), ("next", keys.ACTION_BASE), ("next", keys.REWARD),
-    ("next", keys.REWARD_SHAPED), ("next", keys.DONE), ("next", keys.TERMINATED),
-]
 
 METRIC_COLUMNS = [
     "transitions", "simulated_minutes", "wall_s", "updates", "episodes",
@@ -205,9 +197,9 @@ class Setup:
         for an unbatched env).
       learner: the update (``TD3Learner``, ``SACLearner``); None for a frozen policy,
         which ``train`` only evaluates (the ``act`` recipe).
-      buffers: the paired replay buffers, demo buffer already filled.
-      shaper: the intervention-aware reward shaping.
-      n_step: n-step returns after shaping (``reshil.nstep``), or None for TD(0).
+      buffers: the paired replay buffers, demo buffer already filled; collected batches go
+        in as they are, their transform makes stored rows of them (``reshil.storing``: the
+        stored layout, the reward shaping, n-step returns).
       random_states: numpy generators outside torch (env, operator, evaluation sub-envs)
         a checkpoint saves.
       episode_start: the states of the collection env's generators (``random_states``
@@ -225,36 +217,11 @@ class Setup:
     set_configs: Callable[[list], None]
     learner: TD3Learner | SACLearner | None
     buffers: PairedReplayBuffer | None
-    shaper: InterventionRewardShaper | None
     random_states: dict[str, np.random.RandomState]
     policy_file: dict
     device: torch.device = torch.device("cpu")
-    n_step: NStepStream | None = None
     make_env: Callable[[], EnvBase] | None = None
     episode_start: Callable[[], dict[str, tuple]] | None = None
-
-    def stream_state(self) -> tuple[dict, dict[str, TensorDictBase]]:
-        """What the storing stages (shaping, n-step) hold: their flags, and their held-back
-        rows by name (``shaper-ENV``, ``n_step``), saved with a checkpoint."""
-        shaper = self.shaper.get_state()
-        held = {f"shaper-{env}": rows for env, rows in shaper["held"].items() if rows.shape[0]}
-        n_step = None if self.n_step is None else self.n_step.get_state()
-        if n_step is not None and n_step.shape[0]:
-            held["n_step"] = n_step
-        return {"previous": shaper["previous"], "onsets": shaper["onsets"]}, held
-
-    def set_stream_state(self, flags: dict, held: dict[str, TensorDictBase]) -> None:
-        self.shaper.set_state({"previous": flags["previous"], "onsets": flags["onsets"],
-                               "held": {int(name.removeprefix("shaper-")): rows
-                                        for name, rows in held.items()
-                                        if name.startswith("shaper-")}})
-        if self.n_step is not None:
-            self.n_step.set_state(held.get("n_step"))
-
-    def flush(self) -> TensorDictBase | None:
-        """Releases what the storing stages hold (the stream has ended)."""
-        held = self.shaper.flush()
-        return held if self.n_step is None else self.n_step.flush(held)
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -493,8 +460,8 @@ class RunFolder:
                                       "ours (transitions-NNNNNNNN)")
         return self.checkpoints / name
 
-    def save_checkpoint(self, name: str, state: dict, buffers: PairedReplayBuffer,
-                        held: dict[str, TensorDictBase]) -> pathlib.Path:
+    def save_checkpoint(self, name: str, state: dict,
+                        buffers: PairedReplayBuffer) -> pathlib.Path:
         """Writes everything to ``checkpoints/NAME`` with a manifest of every file, then
         points ``LATEST`` at it: a crash while writing leaves the previous checkpoint the
         latest, intact, and the next start removes the rest (``clean``)."""
@@ -503,8 +470,6 @@ class RunFolder:
         files.remove(staging)
         staging.mkdir(parents=True)
         buffers.dumps(staging / "buffers")
-        for part, rows in held.items():
-            files.save_memmap(rows, staging / "held" / part)
         torch.save(state, staging / "state.pt")
         files.write_manifest(staging)
         previous = self.latest_checkpoint()
@@ -522,7 +487,14 @@ class RunFolder:
         if (folder / files.MANIFEST).is_file():
             files.verify_manifest(folder)
         state = files.load_weights(folder / "state.pt", what="training checkpoint")
-        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+        written = state.get("format") if isinstance(state, dict) else None
+        if isinstance(written, str) and written.startswith("reshil-train-") and \
+                written != STATE_FORMAT:
+            raise files.DataFileError(f"{folder / 'state.pt'} was written by another version "
+                                      f"of reshil (format {written}; this one reads "
+                                      f"{STATE_FORMAT}): resume it with that version, or "
+                                      "start the run again")
+        if written != STATE_FORMAT:
             raise files.DataFileError(f"{folder / 'state.pt'} is not a reshil training "
                                       "checkpoint")
         for key in ("counters", "policy", "learner", "rng"):
@@ -767,8 +739,8 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
                desc=f"{recipe} {config.task} seed {config.seed}", disable=not progress)
 
     def store(batch: TensorDictBase) -> None:
-        """Count what a collected batch did, shape its rewards (held back until final),
-        store both buffers, and owe its updates once learning has started."""
+        """Count what a collected batch did, store it (the buffers' transforms shape it,
+        holding rows back until final), and owe its updates once learning has started."""
         human = int(batch["next", keys.INTERVENTION].sum())
         counters.transitions += batch.shape[0]
         counters.human_transitions += human
@@ -780,10 +752,7 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
         bar.set_postfix(success=live["success"], interventions=(
             f"{counters.window_human / max(counters.window_transitions, 1):.2f}"),
             refresh=False)
-        ready = setup.shaper(format_transitions(batch))
-        if setup.n_step is not None:
-            ready = setup.n_step(ready)
-        setup.buffers.extend(ready.select(*STORED_KEYS))
+        setup.buffers.extend(batch)
         if len(setup.buffers.online) >= config.learning_starts:
             counters.update_debt += batch.shape[0] * config.utd_ratio
 
@@ -814,10 +783,8 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
             # Evaluate, log and checkpoint at fixed intervals.
             if counters.transitions >= counters.next_eval or counters.transitions >= budget:
                 evaluate_log_checkpoint()
-    # The run is over: what shaping still held back can no longer be penalised.
-    held = setup.flush()
-    if held is not None:
-        setup.buffers.extend(held.select(*STORED_KEYS))
+    # The run is over: what the buffers' transforms hold back is final now.
+    setup.buffers.flush()
     bar.close()
     return rows
 
@@ -910,7 +877,6 @@ def _evaluate_frozen(setup: Setup, config: TrainConfig, folder: RunFolder, *, re
 
 def _checkpoint(setup: Setup, folder: RunFolder, counters: Counters,
                 collection: Collection | None) -> None:
-    flags, held = setup.stream_state()
     state = {
         "format": STATE_FORMAT,
         "counters": dataclasses.asdict(counters),
@@ -921,12 +887,10 @@ def _checkpoint(setup: Setup, folder: RunFolder, counters: Counters,
                 "python": random.getstate(),
                 **{name: _random_state_to_tensors(state)
                    for name, state in setup.random_states.items()}},
-        "stream": flags,
         # sync mode: the running episode, replayed on resume (None: not started, or async)
         "episode": None if collection is None else collection.state(),
     }
-    folder.save_checkpoint(f"transitions-{counters.transitions:08d}", state, setup.buffers,
-                           held)
+    folder.save_checkpoint(f"transitions-{counters.transitions:08d}", state, setup.buffers)
     folder.write_policy({**setup.policy_file, "format": POLICY_FORMAT,
                          "transitions": counters.transitions,
                          "actor": setup.actor.state_dict()})
@@ -939,11 +903,12 @@ def _global_numpy_state() -> np.random.RandomState:
 
 
 def _restore(setup: Setup, folder: RunFolder) -> tuple[Counters, list[dict], dict | None]:
-    """Networks, optimisers, targets, both buffers, the storing stages, counters and RNG
-    states from the last checkpoint, and the running episode to replay (sync mode).
+    """Networks, optimisers, targets, both buffers (with the rows their transforms hold
+    back), counters and RNG states from the last checkpoint, and the running episode to
+    replay (sync mode).
 
     In async mode the actor process's env cannot be replayed: the episode that was running
-    is cut there, the rows the storing stages held are stored as they were, and collection
+    is cut there, the rows the transforms held are stored as they were, and collection
     restarts with a new episode."""
     state, checkpoint = folder.load_checkpoint()
     known = {field.name for field in dataclasses.fields(Counters)}
@@ -958,15 +923,6 @@ def _restore(setup: Setup, folder: RunFolder) -> tuple[Counters, list[dict], dic
         raise files.DataFileError(f"{checkpoint / 'state.pt'}: its networks do not fit this "
                                   f"run's ({str(error).splitlines()[0][:160]})") from None
     setup.buffers.loads(checkpoint / "buffers")
-    held_dir = checkpoint / "held"
-    if (held_dir / "meta.json").is_file():  # an older checkpoint: one memory map, cut windows
-        setup.buffers.extend(files.load_memmap(held_dir, what="rows held back for shaping")
-                             .select(*STORED_KEYS))
-        held = {}
-    else:
-        held = {part.name: files.load_memmap(part, what="rows held back for shaping")
-                for part in sorted(held_dir.iterdir())} if held_dir.is_dir() else {}
-    setup.set_stream_state(state.get("stream", {"previous": {}, "onsets": {}}), held)
     rng = state["rng"]
     missing = [name for name in ("torch", "numpy", "python", *setup.random_states)
                if name not in rng]
@@ -985,9 +941,7 @@ def _restore(setup: Setup, folder: RunFolder) -> tuple[Counters, list[dict], dic
         replay = {**replay, "expected": {name: rng[name] for name in replay["start"]}}
     if setup.env is None or replay is None:  # async, or an older checkpoint: cut there
         counters.episode_taken_over = False
-        rest = setup.flush()
-        if rest is not None:
-            setup.buffers.extend(rest.select(*STORED_KEYS))
+        setup.buffers.flush()
         replay = None
     rows = [row for row in folder.read_metrics() if row["transitions"] <= counters.transitions]
     if not rows or rows[-1]["transitions"] != counters.transitions:

@@ -3,7 +3,7 @@
 With both, the acting policy outputs the residual as ``action``; the environment executes
 ``clip(a_base + a_res)``, or the operator's action when it intervenes, and reports what it
 executed under ``next`` (TorchRL keeps the policy's ``action`` as it was; what a step did
-lands in its ``next``). ``reshil.shaping.format_transitions`` turns that into the stored
+lands in its ``next``). ``reshil.storing.format_transitions`` turns that into the stored
 layout. Compose them as ``Compose(InterventionTransform(...), ResidualActionTransform(...))``:
 inverse transforms run last-to-first, so the residual is added before the operator looks.
 """

@@ -143,3 +143,146 @@ def test_the_buffer_interface_a_torchrl_user_expects(tmp_path):
     loaded.loads(tmp_path / "dump")
     assert (loaded.online[:] == buffers.online[:]).all()
     assert loaded.online.writer.state_dict() == buffers.online.writer.state_dict()
+
+
+# ------------------------------------------- collected batches in, stored rows out
+
+def _collected(n: int, seed: int) -> TensorDict:
+    """A collection env's rows (the layout before ``StoredLayout``): the step's report
+    under ``next``, the residual as ``action``; episodes of random length, operator
+    segments of random length."""
+    generator = torch.Generator().manual_seed(seed)
+    done = torch.rand(n, 1, generator=generator) < 0.05
+    human = torch.rand(n, 1, generator=generator) < 0.15
+    human = human | torch.roll(human, 1, 0) | torch.roll(human, 2, 0)  # segments
+    step = torch.arange(float(n)).unsqueeze(-1)
+
+    def random(*shape):
+        return torch.randn(n, *shape, generator=generator)
+
+    return TensorDict({
+        "observation": step.expand(n, 3).clone(), "action": random(6),
+        "action_base": random(6),
+        "next": TensorDict({
+            "observation": (step + 1).expand(n, 3).clone(), "action_base": random(6),
+            "reward": random(1), "done": done, "terminated": done & (random(1) > 0),
+            "action_executed": random(6), "intervention": human,
+            "action_human": random(6) * human}, [n])}, [n])
+
+
+def _pipeline(n_step: int = 3):
+    from reshil.nstep import NStepTransform
+    from reshil.shaping import InterventionRewardTransform, ShapingConfig
+    from reshil.storing import StoredLayout, on_extend
+
+    return on_extend(StoredLayout(), InterventionRewardTransform(ShapingConfig()),
+                     *([NStepTransform(n_step, 0.9)] if n_step > 1 else []))
+
+
+def _by_hand(stream: TensorDict, n_step: int = 3) -> TensorDict:
+    """The pure functions on the whole stream: layout, shaping, n-step."""
+    from reshil.nstep import n_step_transitions
+    from reshil.shaping import ShapingConfig, intervention_penalties
+    from reshil.storing import STORED_KEYS, format_transitions
+
+    rows = format_transitions(stream)
+    penalties, _ = intervention_penalties(rows["intervention"], rows["next", "done"],
+                                          ShapingConfig())
+    rows["next", "reward_shaped"] = (rows["next", "reward"].double()
+                                     - penalties.unsqueeze(-1)).float()
+    rows = rows.select(*STORED_KEYS)
+    return n_step_transitions(rows, n_step, 0.9)[0] if n_step > 1 else rows
+
+
+@pytest.mark.parametrize("cut", [1, 10, 37])
+@pytest.mark.parametrize("n_step", [1, 3])
+def test_collected_batches_become_the_stored_rows_the_pure_functions_give(cut, n_step):
+    stream = _collected(300, cut)
+    buffers = PairedReplayBuffer(1000, transform=_pipeline(n_step))
+    for start in range(0, 300, cut):
+        buffers.extend(stream[start:start + cut])
+    assert len(buffers.online) <= 300 and len(buffers.online) >= 300 - 3 - (n_step - 1)
+    buffers.flush()
+    expected = _by_hand(stream, n_step)
+    assert len(buffers.online) == 300  # nothing lost or duplicated
+    assert set(buffers.online[:].keys(True, True)) == set(expected.keys(True, True))
+    torch.testing.assert_close(buffers.online[:].to_dict(), expected.to_dict(), rtol=0,
+                               atol=1e-6)
+    human = expected["intervention"].reshape(-1)
+    assert (buffers.demo[:] == expected[human]).all()  # the human rows, in order
+
+
+@pytest.mark.parametrize("how", ["dumps", "state_dict"])
+def test_a_buffer_saved_mid_stream_continues_as_if_never_stopped(how, tmp_path):
+    stream = _collected(200, 5)
+    whole = PairedReplayBuffer(1000, transform=_pipeline())
+    for start in range(0, 200, 9):
+        whole.extend(stream[start:start + 9])
+    whole.flush()
+
+    first = PairedReplayBuffer(1000, transform=_pipeline())
+    for start in range(0, 108, 9):
+        first.extend(stream[start:start + 9])
+    state = first.transform.state_dict()  # Compose order: n-step, shaping, layout
+    n_step_held = state["transforms.0._extra_state"]["held"]
+    shaping_held = state["transforms.1._extra_state"]["held"][0]
+    assert n_step_held["size"] == 2 and shaping_held["size"] == 3  # held back right now
+    second = PairedReplayBuffer(1000, transform=_pipeline())
+    if how == "dumps":
+        first.dumps(tmp_path / "dump")
+        second.loads(tmp_path / "dump")
+    else:
+        torch.save(first.state_dict(), tmp_path / "buffers.pt")
+        second.load_state_dict(torch.load(tmp_path / "buffers.pt", weights_only=True))
+    for start in range(108, 200, 9):
+        second.extend(stream[start:start + 9])
+    second.flush()
+    for name in ("online", "demo"):
+        assert (getattr(second, name)[:] == getattr(whole, name)[:]).all()
+
+
+def test_a_dump_loads_only_into_a_buffer_with_the_same_transforms(tmp_path):
+    from reshil import files
+
+    stream = _collected(50, 0)
+    with_transforms = PairedReplayBuffer(100, transform=_pipeline())
+    with_transforms.extend(stream)
+    with_transforms.extend_demos(with_transforms.online[:4])
+    with_transforms.dumps(tmp_path / "with")
+    with pytest.raises(files.DataFileError, match="state of other transforms"):
+        PairedReplayBuffer(100).loads(tmp_path / "with")
+    with pytest.raises(files.DataFileError, match="state of other transforms"):
+        PairedReplayBuffer(100, transform=_pipeline(n_step=1)).loads(tmp_path / "with")
+    plain = PairedReplayBuffer(100)
+    plain.extend(with_transforms.online[:])
+    plain.dumps(tmp_path / "plain")
+    with pytest.raises(files.DataFileError, match="transform.pt is missing"):
+        PairedReplayBuffer(100, transform=_pipeline()).loads(tmp_path / "plain")
+
+
+def test_flush_passes_each_stages_rows_through_the_stages_after_it():
+    from reshil import storing
+
+    stream = _collected(40, 2)
+    pipeline = _pipeline()
+    released = [pipeline.inv(stream[:20]), pipeline.inv(stream[20:])]
+    rest = storing.flush(pipeline)
+    # shaping held its last 3 rows; they went through the n-step stage, which then
+    # released them with what it held itself
+    got = torch.cat([part for part in (*released, rest) if part is not None])
+    torch.testing.assert_close(got.to_dict(), _by_hand(stream).to_dict(), rtol=0, atol=1e-6)
+    assert storing.flush(pipeline) is None  # nothing is held any more
+
+
+def test_collected_rows_missing_a_stored_key_are_refused_by_name():
+    from reshil.storing import StoredLayout
+
+    stream = _collected(5, 0)
+    del stream["next", "terminated"]
+    with pytest.raises(KeyError, match="terminated"):
+        PairedReplayBuffer(10, transform=StoredLayout()).extend(stream)
+
+
+def test_a_transform_that_is_not_one_is_refused():
+    with pytest.raises(TypeError, match="TorchRL Transform or a callable"):
+        PairedReplayBuffer(10, transform=3)

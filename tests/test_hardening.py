@@ -120,7 +120,8 @@ def test_no_loader_runs_a_pickle_payload(reseal, dataset, finished_run, tiny, tm
     shutil.copytree(bad_demos, cell / "demos")
     no_base = [item for item in tiny if not item.startswith(("base_checkpoint=", "base_cache="))]
     cases.append(["train", "res_hil", *no_base, f"base_cache={cache}", "--out", tmp_path / "r2"])
-    # A run folder whose online buffer, held rows or config hold the payload.
+    # A run folder whose online buffer, the buffers' transform state (the rows held back
+    # for shaping) or config hold the payload.
     for part in ("online", "demo"):
         run = _copy(finished_run, tmp_path, f"run-{part}")
         _plant_pickle(_checkpoint_dir(run) / "buffers" / part / "rows", marker, reseal=reseal)
@@ -128,10 +129,10 @@ def test_no_loader_runs_a_pickle_payload(reseal, dataset, finished_run, tiny, tm
             files.write_manifest(_checkpoint_dir(run))
         cases.append(["train", "--resume", run])
     run = _copy(finished_run, tmp_path, "run-held")
-    held = _checkpoint_dir(run) / "held" / "shaper-0"
-    if not held.is_dir():
-        files.save_memmap(TensorDict({"x": torch.zeros(2, 1)}, [2]), held)
-    _plant_pickle(held, marker, reseal=reseal)
+    held = _checkpoint_dir(run) / "buffers" / "transform.pt"
+    assert held.is_file()
+    state = torch.load(held, weights_only=True)
+    torch.save({**state, "transforms.0._extra_state": Payload(marker)}, held)
     if reseal:
         files.write_manifest(_checkpoint_dir(run))
     cases.append(["train", "--resume", run])
@@ -214,10 +215,7 @@ def test_every_kind_of_file_we_write_is_refused_truncated(dataset, finished_run,
         r = run_copy(name)
         checks.append((_checkpoint_dir(r) / relative, ["train", "--resume", r]))
     r = run_copy("r-held")
-    held = _checkpoint_dir(r) / "held"
-    leaf = next(held.rglob("*.memmap"), None) if held.is_dir() else None
-    if leaf is not None:
-        checks.append((leaf, ["train", "--resume", r]))
+    checks.append((_checkpoint_dir(r) / "buffers" / "transform.pt", ["train", "--resume", r]))
     for name, relative in [("r-config", "config.json"), ("r-metrics", "metrics.csv"),
                            ("r-latest", "checkpoints/LATEST")]:
         r = run_copy(name)
@@ -524,3 +522,14 @@ def test_a_sample_of_fuzzed_command_lines_fails_cleanly_as_processes(fuzz_paths)
         done = subprocess.run([sys.executable, "-m", "reshil.cli", *argv], capture_output=True,
                               text=True, env=environment, timeout=300)
         _assert_refused(done.returncode, done.stderr)
+
+
+def test_a_checkpoint_of_another_version_says_so(finished_run, tmp_path, capsys):
+    run = _copy(finished_run, tmp_path, "older")
+    state_file = _checkpoint_dir(run) / "state.pt"
+    state = torch.load(state_file, weights_only=True)
+    torch.save({**state, "format": "reshil-train-1"}, state_file)
+    files.write_manifest(_checkpoint_dir(run))
+    code, err = _run_cli(["train", "--resume", run], capsys)
+    _assert_refused(code, err, name="written by another version of reshil")
+    assert "reshil-train-1" in err and train.STATE_FORMAT in err

@@ -13,7 +13,7 @@ from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 
 from reshil.loss import TD3BCResidualLoss, bc_errors, residual_penalties
 from reshil.networks import ResidualMLP, make_critic, make_residual_actor
-from reshil.shaping import format_transitions
+from reshil.storing import format_transitions
 from reshil.transforms import InterventionTransform, ResidualActionTransform
 
 OBS, ACT, N = 3, 2, 6

@@ -70,3 +70,56 @@ def test_pending_puts_an_earlier_stages_rows_after_the_held_ones():
     pending = stream.pending(rows[4:])
     assert pending["observation"].reshape(-1).tolist() == [2, 3, 4, 5]
     assert pending[keys.STEPS_TO_NEXT_OBS].reshape(-1).tolist() == [3, 3, 2, 1]
+
+
+@pytest.mark.parametrize("cut", [1, 5, 13])
+def test_the_transform_in_a_torchrl_buffer_matches_the_pure_function(cut):
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    from reshil.nstep import NStepTransform
+
+    generator = torch.Generator().manual_seed(cut)
+    rows = _stream((torch.rand(120, generator=generator) < 0.1).tolist())
+    expected, _ = n_step_transitions(rows, 3, 0.97)
+    n_step = NStepTransform(3, 0.97)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(200), transform=n_step)
+    for start in range(0, 120, cut):
+        buffer.extend(rows[start:start + cut])
+        if start == 60:  # its state round-trips through a TorchRL buffer's state_dict
+            copy = ReplayBuffer(storage=LazyTensorStorage(200), transform=NStepTransform(3, 0.97))
+            copy.load_state_dict(buffer.state_dict())
+            buffer, n_step = copy, copy.transform[0]
+    buffer.extend(n_step.flush())
+    assert len(buffer) == 120 and (buffer[:] == expected).all()
+
+
+def test_torchrls_multistep_transform_differs_only_in_the_terminal_flags():
+    """Why reshil has its own n-step transform: on the rows it releases, TorchRL's
+    MultiStepTransform gives the same rewards, next observations and step counts, but
+    keeps row t's done flags while its next observation is t + m - 1's, so a window that
+    reaches a termination would bootstrap from the terminal observation."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.envs import MultiStepTransform
+
+    generator = torch.Generator().manual_seed(0)
+    rows = _stream((torch.rand(60, generator=generator) < 0.12).tolist())
+    ours, _ = n_step_transitions(rows, 3, 0.9, reward_keys=[("next", "reward")])
+    buffer = ReplayBuffer(storage=LazyTensorStorage(100),
+                          transform=MultiStepTransform(3, 0.9))
+    for start in range(0, 60, 7):
+        buffer.extend(rows[start:start + 7])
+    theirs = buffer[:]
+    released = len(theirs)
+    assert released == 60 - 3  # it never releases its last n rows
+    ours = ours[:released]
+    torch.testing.assert_close(theirs["next", "reward"], ours["next", "reward"])
+    assert torch.equal(theirs["next", "observation"], ours["next", "observation"])
+    assert torch.equal(theirs[keys.STEPS_TO_NEXT_OBS].reshape(-1),
+                       ours[keys.STEPS_TO_NEXT_OBS].reshape(-1))
+    # the rows whose window ends at a termination further on
+    ends_later = (ours["next", "terminated"] & ~rows[:released]["next", "terminated"]).reshape(-1)
+    assert ends_later.sum() >= 2
+    assert not theirs["next", "terminated"].reshape(-1)[ends_later].any()
+    assert ours["next", "terminated"].reshape(-1)[ends_later].all()
+    differs = theirs["next", "terminated"] != ours["next", "terminated"]
+    assert torch.equal(differs.reshape(-1), ends_later)

@@ -60,8 +60,13 @@ def test_resfit_trains_a_residual_with_n_step_returns_and_no_operator(
     # a pure TD3 objective: the actor loss is its RL term alone (no BC, no penalty)
     assert float(rows[-1]["loss_actor"]) == pytest.approx(float(rows[-1]["loss_actor_rl"]))
     from reshil.buffers import PairedReplayBuffer
+    from reshil.nstep import NStepTransform
+    from reshil.shaping import InterventionRewardTransform
+    from reshil.storing import StoredLayout, on_extend
 
-    buffers = PairedReplayBuffer(1000)
+    # a dump loads into a buffer with the same transforms (their held rows are in it)
+    buffers = PairedReplayBuffer(1000, transform=on_extend(
+        StoredLayout(), InterventionRewardTransform(), NStepTransform(3, 0.99)))
     buffers.loads(run_dir / "checkpoints" / "transitions-00000060" / "buffers")
     steps = buffers.online.storage.get(slice(0, len(buffers.online)))[keys.STEPS_TO_NEXT_OBS]
     assert int(steps.max()) == 3 and int(steps.min()) >= 1

@@ -9,7 +9,8 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import Compose, MultiStepTransform
 
 from reshil.shaping import (InterventionRewardShaper, InterventionRewardTransform,
-                            ShapingConfig, format_transitions, intervention_penalties)
+                            ShapingConfig, intervention_penalties)
+from reshil.storing import format_transitions
 
 PAPER = ShapingConfig(lambda_int=0.05, rho=0.6, penalised_steps=3, penalised_onsets=2)
 

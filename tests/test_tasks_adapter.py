@@ -98,7 +98,7 @@ def test_res_hil_transforms_run_on_a_task_with_the_simulated_operator():
     from tensordict.nn import TensorDictModule
     from torchrl.envs import Compose
 
-    from reshil.shaping import format_transitions
+    from reshil.storing import format_transitions
     from reshil.tasks import SimulatedOperator
     from reshil.transforms import InterventionTransform, ResidualActionTransform
 

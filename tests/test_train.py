@@ -239,7 +239,7 @@ def test_a_crash_while_checkpointing_keeps_the_last_good_one(tiny, tmp_path, mon
 def test_updates_reach_the_collection_policy(tiny):
     config = TrainConfig.from_overrides(tiny)
     setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
-    setup.buffers.extend(setup.buffers.demo.sample(32))  # something online to sample
+    setup.buffers.online.extend(setup.buffers.demo.sample(32))  # stored rows, online
     output_layer = setup.actor.module.mlp[-1]
     assert output_layer.weight.abs().max() == 0  # zero init
     for _ in range(config.policy_delay):
