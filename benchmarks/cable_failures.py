@@ -1,8 +1,8 @@
 """Where a policy's cable episodes end: for each of the first N evaluation configurations,
 the outcome, whether and when the cable was routed, the winding, the plug's tip relative to
 the socket at the end (off its axis, and depth: negative is above the entrance) and the
-peak contact force. It locates the cable tasks' failures for calibration (README, "The
-other tasks").
+peak contact force. It locates the cable tasks' failures for calibration (docs/notes.md, "Calibrating
+the cable for ACT-20").
 
     python benchmarks/cable_failures.py \
         --policy base:runs/base_policy/cable_2cam/20demos-seed0/act.pt

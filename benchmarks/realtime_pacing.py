@@ -4,7 +4,7 @@ Runs ``reshil train res_hil learner_mode=async realtime=on`` (the simulated oper
 the loop, the ACT-20 base) for ``--steps`` control steps, once per ``--utd`` value, and
 prints the actor's step periods: median (and its deviation from 1/7 s), p99, max, late
 steps (started more than 10 ms after their deadline), and whether every transition the
-actor stepped reached the learner. At 116 updates/s (README, "Speed"), utd 4 keeps the
+actor stepped reached the learner. At 116 updates/s (docs/results.md, "Speed"), utd 4 keeps the
 learner busy a quarter of the time at 7 Hz, and utd 16 keeps it busy all the time. The
 learner also runs its 50-episode evaluations (every 2 simulated minutes) meanwhile.
 

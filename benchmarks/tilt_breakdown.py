@@ -1,7 +1,7 @@
 """Success of the cached ACT base policies by the episode's in-hand peg tilt, and by block
 of 50 evaluation configurations: where on the task's randomisation a base policy fails, and
 how much the protocol's 50 configurations move a base's success (the peg-in-hole
-calibration, README).
+calibration, docs/notes.md).
 
     python benchmarks/tilt_breakdown.py                         # ACT-20, both peg tasks
     python benchmarks/tilt_breakdown.py --blocks 4              # 200 configurations

@@ -98,7 +98,7 @@ class CableSettings:
     start_offset_low: tuple[float, float, float] = (-0.05, -0.13, 0.08)
     start_offset_high: tuple[float, float, float] = (0.01, -0.08, 0.11)  # TCP - post base
     # post and socket, each axis. The paper randomises only the grasp and the gripper pose;
-    # at +-15 mm ACT-20 reached 4-18% (README, "Demonstrations and the ACT base policy")
+    # at +-15 mm ACT-20 reached 4-18% (docs/notes.md, calibrating the cable)
     max_placement_m: float = 0.005
     time_limit_s: float = 30.0  # 210 steps; the expert takes ~5.6 s
     jam_force_n: float = 50.0

@@ -70,7 +70,7 @@ class VentSettings:
 
     max_grasp_offset_m: float = 0.008  # grasp point along the lid, from its centre
     # Handle tilt in the fingers: the peg's easy range. At 8 deg ACT-20 reached 72% (60-80)
-    # against the paper's 44%; at 15 it reaches 52% (44-64) (README, calibration).
+    # against the paper's 44%; at 15 it reaches 52% (44-64) (docs/results.md, the ACT base policies).
     max_lid_tilt_deg: float = 15.0
     max_gripper_yaw_deg: float = 15.0  # initial TCP yaw about the vertical
     start_offset_low: tuple[float, float, float] = (-0.04, -0.04, 0.08)

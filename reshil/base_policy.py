@@ -29,7 +29,7 @@ CHECKPOINT_FORMAT = "reshil-act-1"
 STD_FLOOR = 1e-3  # normalisation: features that barely vary in the demos stay finite
 # Pretraining length scales with the data: the same number of passes over 20 or 100 demos
 # (~170 epochs of batch-64 rows). A fixed 2000 iterations left ACT-100 at ~34 epochs,
-# under-trained: 42% against 84% with 10,000 iterations (easy, seed 0; README).
+# under-trained: 42% against 84% with 10,000 iterations (easy, seed 0; docs/results.md).
 ITERATIONS_PER_DEMO = 100
 
 

@@ -206,6 +206,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         recipe, run_dir = saved["recipe"], pathlib.Path(args.resume)
         module, _ = reshil_recipes.resolve(recipe)
         config = TrainConfig.from_dict(saved["config"])
+        if args.print_config:
+            return _print_config(recipe, config, run_dir)
     else:
         if not args.recipe:
             raise ValueError("give a recipe (or --resume RUN_DIR); recipes: "
@@ -214,6 +216,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         module, values = reshil_recipes.resolve(recipe)
         config = TrainConfig.from_overrides(args.overrides, base=values).with_absolute_paths()
         run_dir = pathlib.Path(args.out or f"runs/train/{recipe}-{config.task}-seed{config.seed}")
+        if args.print_config:
+            return _print_config(recipe, config, run_dir)
         folder = train.RunFolder(run_dir)
         files.check_output_folder(run_dir)
         if folder.holds_run() and not args.overwrite:
@@ -243,17 +247,28 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train_epilog() -> str:
+def _print_config(recipe: str, config, run_dir) -> int:
+    """``--print-config``: the resolved run, as JSON; nothing is built or written."""
+    import json
+
+    print(json.dumps({"recipe": recipe, "run_dir": str(run_dir), "config": config.to_dict()},
+                     indent=2))
+    return 0
+
+
+def _train_epilog(recipe: str | None = None) -> str:
+    """The recipes, then every config key with ``recipe``'s value (res_hil's if None)."""
     import reshil_recipes
     from reshil.config import TrainConfig
 
+    shown = reshil_recipes.resolve(recipe)[1] if recipe else {}
     lines = ["recipes:"]
     for name in reshil_recipes.recipe_names():
         module, values = reshil_recipes.resolve(name)
         changes = " ".join(f"{k}={v}" for k, v in values.items()) or "(the defaults below)"
         lines.append(f"  {name:<22} {changes}")
-    lines += ["", "config keys (key=value; defaults are the res_hil recipe's):",
-              TrainConfig.help_text()]
+    lines += ["", f"config keys (key=value; defaults are the {recipe or 'res_hil'} recipe's):",
+              TrainConfig.help_text(shown)]
     return "\n".join(lines)
 
 
@@ -311,7 +326,25 @@ def _add_person_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=_seed, default=0, help="seeds the initial configurations")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _recipe_asking_for_help(argv: list[str]) -> str | None:
+    """The recipe of ``reshil train RECIPE ... --help``, so its help shows its own values;
+    None without one (or for a name that is no recipe: the help lists them)."""
+    if not argv or argv[0] != "train" or not {"-h", "--help"} & set(argv):
+        return None
+    skip = False
+    for item in argv[1:]:
+        if skip:
+            skip = False
+        elif item in ("--out", "--resume"):
+            skip = True  # its value is a path, not a recipe
+        elif not item.startswith("-") and "=" not in item:
+            import reshil_recipes
+
+            return item if item in reshil_recipes.recipe_names() else None
+    return None
+
+
+def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="reshil",
         description="Human-in-the-loop residual RL (Res-HIL) on TorchRL, with simulated UR5 "
@@ -448,7 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
     pretrain_parser.set_defaults(func=_cmd_pretrain)
     train_parser = commands.add_parser(
         "train", help="train a recipe online (Res-HIL, its ablations) into a run folder",
-        formatter_class=argparse.RawDescriptionHelpFormatter, epilog_factory=_train_epilog,
+        formatter_class=argparse.RawDescriptionHelpFormatter, epilog_factory=lambda: _train_epilog(help_recipe),
         description="Train RECIPE on a simulated task with the simulated operator in the "
                     "loop (operator=keyboard|spacemouse|gamepad puts you there instead, at "
                     "7 Hz, with the learner in parallel). The run folder gets config.json, metrics.csv (one row per "
@@ -466,6 +499,9 @@ def build_parser() -> argparse.ArgumentParser:
     train_parser.add_argument("--overwrite", action="store_true",
                               help="replace the run folder if it holds a run")
     train_parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    train_parser.add_argument("--print-config", action="store_true",
+                              help="print the resolved config (the recipe's values, then "
+                                   "key=value) as JSON and run nothing")
     train_parser.set_defaults(func=_cmd_train)
     return parser
 
@@ -495,7 +531,8 @@ def _one_line(error: BaseException) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     from reshil.devices import DeviceUnavailable
 
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(help_recipe=_recipe_asking_for_help(argv))
     # Options and key=value items in any order: argparse stops filling the train
     # command's key=value list at the first option, so the rest is collected here.
     args, extras = parser.parse_known_args(argv)

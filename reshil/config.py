@@ -62,7 +62,7 @@ class TrainConfig:
         0, "budget in transitions; when > 0 it replaces budget_minutes")
     operator: Literal["sim", "none", "keyboard", "spacemouse", "gamepad"] = _field(
         "sim", "who intervenes: the simulated operator, nobody, or a person at the keyboard, "
-               "with a SpaceMouse or a gamepad, watching the MuJoCo viewer (README: Putting "
+               "with a SpaceMouse or a gamepad, watching the MuJoCo viewer (docs/human-in-the-loop.md: Putting "
                "a human in the loop)")
 
     # The base policy
@@ -89,7 +89,7 @@ class TrainConfig:
     zero_init: bool = _field(True, "zero-initialise the residual's output layer")
     critic_layer_norm: bool = _field(
         True, "LayerNorm in the critics (RLPD-style; open in the paper: without it the "
-              "critic loss grew again after 4 minutes in our runs, see README)")
+              "critic loss grew again after 4 minutes in our runs, see docs/notes.md)")
 
     # TD3 + BC (the paper's appendix table)
     gamma: float = _field(0.97, "discount")
@@ -132,7 +132,7 @@ class TrainConfig:
     utd_ratio: float = _field(
         4.0, "updates per collected transition, the same for every method (open in the "
              "paper, whose learner runs in parallel; at 1 the TD3 term drove the residual "
-             "to its bound and success to 0% in our runs, see README)")
+             "to its bound and success to 0% in our runs, see docs/notes.md)")
     frames_per_batch: int = _field(10, "transitions collected between update phases")
     learning_starts: int = _field(
         256, "online transitions before the first update (the demo buffer is full from the "
@@ -161,7 +161,7 @@ class TrainConfig:
     eval_batch: int = _field(
         10, "evaluation episodes run side by side, as sub-envs of one TorchRL SerialEnv, so "
             "the base and the actor see them as one batch (1.57x faster than 1, one after "
-            "another, on the ACT-20 base's evaluation; README: Speed)")
+            "another, on the ACT-20 base's evaluation; docs/results.md: Speed)")
     logger: Literal["csv", "tensorboard", "wandb"] = _field(
         "csv", "TorchRL logger for scalars (metrics.csv is always written)")
     device: str = _field("auto", "learner device: auto (cuda when present), cpu or cuda")
@@ -289,6 +289,23 @@ class TrainConfig:
         return "\n".join(lines)
 
 
+def reference_markdown() -> str:
+    """The config reference page (``docs/config.md``): every key, its default and its doc,
+    from the schema itself. Regenerate the page with ``python -m reshil.config``."""
+    config = TrainConfig()
+    rows = ["# Config reference", "",
+            "Every key of `reshil train RECIPE key=value ...`, with `TrainConfig`'s default "
+            "(the `res_hil` recipe's; `reshil train RECIPE --help` lists a recipe's own "
+            "values). Made from the schema's own help text by `python -m reshil.config`.",
+            "", "| key | default | what |", "|---|---|---|"]
+    for field in dataclasses.fields(TrainConfig):
+        value = getattr(config, field.name)
+        shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
+        doc = field.metadata["doc"].replace("|", "\\|")
+        rows.append(f"| `{field.name}` | {f'`{shown}`' if shown != '' else '(empty)'} | {doc} |")
+    return "\n".join(rows) + "\n"
+
+
 def _hints() -> dict:
     return typing.get_type_hints(TrainConfig)
 
@@ -339,3 +356,7 @@ def _coerce(name: str, hint: Any, value: Any) -> Any:
         shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
         raise ValueError(f"bad value for {name}: {shown} ({error})") from None
     raise TypeError(f"no parser for {name} of type {hint}")
+
+
+if __name__ == "__main__":
+    print(reference_markdown(), end="")

@@ -79,7 +79,8 @@ class TD3BCResidualLoss(TD3Loss):
     separate methods so the loop can delay the actor.
 
     Res-HIL's settings (the MSE critic loss, the shaped reward, the paper's discount) are
-    ``TD3BCResidualLoss.res_hil(actor, critic, bounds=...)``.
+    ``TD3BCResidualLoss.res_hil(actor, critic, bounds=...)``. ``docs/loss.md`` swaps it into
+    TorchRL's TD3 training pieces, in a script CI runs.
 
     Args:
       actor_network: residual actor reading ``observation`` and ``action_base``, writing

@@ -91,3 +91,34 @@ def test_help(capsys, command):
         cli.main([*command, "--help"])
     assert exit_info.value.code == 0
     assert "usage: reshil" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("recipe,expected", [
+    ("hil_serl", ["batch_size=256", "lambda_bc=0.0", "gamma=0.97"]),
+    ("res_hil", ["batch_size=64", "lambda_bc=0.4"]),
+    ("res_hil_no_bc", ["batch_size=64", "lambda_bc=0.0"]),
+    (None, ["batch_size=64", "lambda_bc=0.4"]),
+])
+def test_train_help_shows_the_recipes_own_values(capsys, recipe, expected):
+    with pytest.raises(SystemExit):
+        cli.main(["train", *([recipe] if recipe else []), "--out", "somewhere", "--help"])
+    out = capsys.readouterr().out
+    assert f"defaults are the {recipe or 'res_hil'} recipe's" in out
+    keys = {line.strip() for line in out.splitlines() if line.startswith("  ") and
+            "=" in line and not line.startswith("   ")}
+    assert set(expected) <= keys, sorted(keys)[:10]
+
+
+def test_print_config_shows_the_resolved_config_and_runs_nothing(capsys, tmp_path):
+    import json
+
+    cache = tmp_path / "cache"
+    code = cli.main(["train", "hil_serl", "seed=3", f"base_cache={cache}", "--print-config",
+                     "--out", str(tmp_path / "run")])
+    assert code == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["recipe"] == "hil_serl" and shown["run_dir"] == str(tmp_path / "run")
+    assert (shown["config"]["seed"], shown["config"]["batch_size"]) == (3, 256)
+    assert not cache.exists() and not (tmp_path / "run").exists()  # no demos, no folder
+    with pytest.raises(SystemExit):  # a bad value is still refused
+        cli.main(["train", "hil_serl", "seed=-1", "--print-config"])

@@ -16,7 +16,7 @@ from conftest import CABLE_TASKS, TASKS
 
 def _episodes(task: str) -> int:
     """20 episodes; 8 for the cable tasks (up to 210 steps each, the slowest physics). The
-    50-episode figures come from `reshil eval` (README)."""
+    50-episode figures come from `reshil eval` (docs/results.md)."""
     return 8 if task in CABLE_TASKS else 20
 
 
@@ -41,7 +41,7 @@ def test_expert_solves_the_task(task):
 
 @pytest.mark.parametrize("task", TASKS)
 def test_operator_rescues_a_random_policy_without_driving_everything(task):
-    # 20 episodes on every task: at the cable's ~90% (README), 8 episodes fall below 80%
+    # 20 episodes on every task: at the cable's ~90% (docs/results.md), 8 episodes fall below 80%
     # about one time in five, whatever the code; 20 do about one time in twenty.
     success, ratio = _run(task, "random", operator=True, episodes=20)
     assert success >= 0.8
