@@ -22,13 +22,12 @@ import time
 
 import torch
 
-import reshil_recipes
-from reshil import train
+from reshil import recipes, train
 from reshil.config import TrainConfig
 
 
 def setup_for(task: str, seed: int, batch: int, episodes: int) -> train.Setup:
-    module, defaults = reshil_recipes.resolve("res_hil")
+    module, defaults = recipes.resolve("res_hil")
     config = TrainConfig.from_overrides(
         [f"task={task}", f"seed={seed}", f"eval_batch={batch}", f"eval_episodes={episodes}"],
         defaults)

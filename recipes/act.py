@@ -18,7 +18,7 @@ from reshil.config import TrainConfig
 from reshil.networks import make_residual_actor
 from reshil.train import Setup
 
-from .common import evaluation_env, frozen_base, resolve_base
+from .common import evaluation_env, frozen_base, resolve_base, run_as_script
 
 DEFAULTS: dict = {"operator": "none"}
 PRESETS: dict[str, dict] = {"act_100": {"n_demos": 100}}
@@ -41,3 +41,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
 
 
 __all__ = ["DEFAULTS", "PRESETS", "build"]
+
+
+if __name__ == "__main__":
+    run_as_script("act")

@@ -225,6 +225,16 @@ def frozen_base(checkpoint: dict, num_envs: int = 1) -> base_policy.FrozenACTPol
     return base_policy.FrozenACTPolicy(checkpoint, num_envs=num_envs)
 
 
+def run_as_script(name: str) -> None:
+    """``python -m reshil_recipes.NAME key=value ...`` is ``reshil train NAME key=value
+    ...`` (the way TorchRL's example scripts run)."""
+    import sys
+
+    from reshil.cli import main
+
+    sys.exit(main(["train", name, *sys.argv[1:]]))
+
+
 def _bar(total: int, desc: str, unit: str, enabled: bool):
     from tqdm import tqdm
 
@@ -233,4 +243,4 @@ def _bar(total: int, desc: str, unit: str, enabled: bool):
 
 __all__ = ["CollectionEnv", "FrozenBase", "base_checkpoint", "cache_cell", "demo_dataset",
            "demo_transitions", "demonstrations", "envs", "frozen_base", "make_operator",
-           "nobody", "resolve_base", "shaping"]
+           "nobody", "resolve_base", "run_as_script", "shaping"]

@@ -34,7 +34,7 @@ from reshil.networks import make_critic, make_gaussian_actor
 from reshil.storing import StoredLayout, on_extend
 from reshil.train import SACLearner, Setup, resolve_device, seed_everything
 
-from .common import demo_dataset, demo_transitions, envs, shaping
+from .common import demo_dataset, demo_transitions, envs, run_as_script, shaping
 
 ACTION_DIM = 6
 
@@ -92,3 +92,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
 
 
 __all__ = ["DEFAULTS", "build"]
+
+
+if __name__ == "__main__":
+    run_as_script("hil_serl")

@@ -25,7 +25,7 @@ from reshil.storing import StoredLayout, on_extend
 from reshil.train import Setup, TD3Learner, resolve_device, seed_everything
 
 from .common import (FrozenBase, demo_transitions, envs, frozen_base, nobody, resolve_base,
-                     shaping)
+                     run_as_script, shaping)
 
 DEFAULTS: dict = {}  # TrainConfig's defaults are this recipe's
 
@@ -95,3 +95,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
 
 
 __all__ = ["DEFAULTS", "PRESETS", "build", "exploration_policy", "nobody"]
+
+
+if __name__ == "__main__":
+    run_as_script("res_hil")

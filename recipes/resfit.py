@@ -21,6 +21,7 @@ update-to-data ratio is the shared 4 (ResFiT's own is 4 too).
 
 from __future__ import annotations
 
+from .common import run_as_script
 from .res_hil import build
 
 DEFAULTS: dict = {
@@ -33,3 +34,7 @@ DEFAULTS: dict = {
 }
 
 __all__ = ["DEFAULTS", "build"]
+
+
+if __name__ == "__main__":
+    run_as_script("resfit")

@@ -192,8 +192,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                             message=".*WeightUpdaterBase is deprecated.*")
     import torch
 
-    import reshil_recipes
-    from reshil import files, train
+    from reshil import files, recipes, train
     from reshil.config import TrainConfig
 
     if args.resume:
@@ -204,16 +203,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
         folder = train.RunFolder(args.resume)
         saved = folder.read_config()
         recipe, run_dir = saved["recipe"], pathlib.Path(args.resume)
-        module, _ = reshil_recipes.resolve(recipe)
+        module, _ = recipes.resolve(recipe)
         config = TrainConfig.from_dict(saved["config"])
         if args.print_config:
             return _print_config(recipe, config, run_dir)
     else:
         if not args.recipe:
             raise ValueError("give a recipe (or --resume RUN_DIR); recipes: "
-                             f"{', '.join(reshil_recipes.recipe_names())}")
+                             f"{', '.join(recipes.recipe_names())}")
         recipe = args.recipe
-        module, values = reshil_recipes.resolve(recipe)
+        module, values = recipes.resolve(recipe)
         config = TrainConfig.from_overrides(args.overrides, base=values).with_absolute_paths()
         run_dir = pathlib.Path(args.out or f"runs/train/{recipe}-{config.task}-seed{config.seed}")
         if args.print_config:
@@ -258,13 +257,13 @@ def _print_config(recipe: str, config, run_dir) -> int:
 
 def _train_epilog(recipe: str | None = None) -> str:
     """The recipes, then every config key with ``recipe``'s value (res_hil's if None)."""
-    import reshil_recipes
+    from reshil import recipes
     from reshil.config import TrainConfig
 
-    shown = reshil_recipes.resolve(recipe)[1] if recipe else {}
+    shown = recipes.resolve(recipe)[1] if recipe else {}
     lines = ["recipes:"]
-    for name in reshil_recipes.recipe_names():
-        module, values = reshil_recipes.resolve(name)
+    for name in recipes.recipe_names():
+        module, values = recipes.resolve(name)
         changes = " ".join(f"{k}={v}" for k, v in values.items()) or "(the defaults below)"
         lines.append(f"  {name:<22} {changes}")
     lines += ["", f"config keys (key=value; defaults are the {recipe or 'res_hil'} recipe's):",
@@ -338,9 +337,9 @@ def _recipe_asking_for_help(argv: list[str]) -> str | None:
         elif item in ("--out", "--resume"):
             skip = True  # its value is a path, not a recipe
         elif not item.startswith("-") and "=" not in item:
-            import reshil_recipes
+            from reshil import recipes
 
-            return item if item in reshil_recipes.recipe_names() else None
+            return item if item in recipes.recipe_names() or "." in item else None
     return None
 
 

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import ast
 import pathlib
+import shutil
 import subprocess
 import sys
 import zipfile
+
+import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -19,6 +22,67 @@ def _imports(path: pathlib.Path) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             names.add(node.module.split(".")[0])
     return names
+
+
+# The method's parts: they work on any TorchRL env, so they never import the adapter to
+# reshil's tasks (reshil.tasks) or the tasks themselves.
+METHOD_PARTS = ("keys", "storing", "shaping", "nstep", "buffers", "loss", "networks",
+                "transforms", "files", "recipes")
+
+
+def _modules_imported(path: pathlib.Path) -> set[str]:
+    """Full dotted names a file imports (``from reshil import tasks`` is ``reshil.tasks``),
+    function-local imports included."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.add(node.module)
+            names.update(f"{node.module}.{alias.name}" for alias in node.names)
+    return names
+
+
+def import_violations(root: pathlib.Path) -> list[str]:
+    """Imports that run the wrong way in the tree at ``root``: the library importing its
+    recipes, the method's parts importing the task adapter or the tasks."""
+    found = []
+    for path in sorted((root / "reshil").rglob("*.py")):
+        imported = _modules_imported(path)
+        name = path.relative_to(root)
+        if any(module.split(".")[0] == "reshil_recipes" for module in imported):
+            found.append(f"{name} imports reshil_recipes (the library never imports its "
+                         "recipes: they are found through reshil.recipes)")
+        if path.stem in METHOD_PARTS and \
+                any(module in ("reshil.tasks", "reshil_envs") or module.startswith(
+                    ("reshil.tasks.", "reshil_envs.")) for module in imported):
+            found.append(f"{name} imports the task adapter or the tasks")
+    return found
+
+
+def test_imports_run_one_way():
+    assert import_violations(ROOT) == []
+
+
+@pytest.mark.parametrize("planted", [
+    ("reshil/cli.py", "import reshil_recipes.res_hil\n"),
+    ("reshil/train.py", "    from reshil_recipes import common\n"),
+    ("reshil/loss.py", "from reshil import tasks\n"),
+    ("reshil/buffers.py", "import reshil_envs\n"),
+])
+def test_the_import_check_fails_on_an_import_the_wrong_way(tmp_path, planted):
+    file, line = planted
+    shutil.copytree(ROOT / "reshil", tmp_path / "reshil")
+    target = tmp_path / file
+    text = target.read_text()
+    if line.startswith(" "):  # inside a function: after the first def's first line
+        start = text.index("\ndef ")
+        end = text.index("\n", start + 1) + 1
+        text = text[:end] + line + text[end:]
+    else:
+        text = line + text
+    target.write_text(text)
+    assert len(import_violations(tmp_path)) == 1
 
 
 def test_envs_imports_only_the_simulator_stack():

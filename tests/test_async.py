@@ -10,15 +10,14 @@ import math
 import pytest
 import torch
 
-import reshil_recipes
-from reshil import keys, train
+from reshil import keys, recipes, train
 from reshil.actor import ActorFinished, ActorProcess
 from reshil.config import TrainConfig
 
 
 def _run(tiny, tmp_path, *overrides):
     config = TrainConfig.from_overrides([*tiny, *overrides])
-    setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
+    setup = recipes.resolve("res_hil")[0].build(config, progress=False)
     rows = train.train(setup, config, tmp_path, recipe="res_hil", progress=False)
     return setup, rows, json.loads((tmp_path / "actor.json").read_text())
 
@@ -40,7 +39,7 @@ def test_every_transition_the_actor_stepped_reaches_the_buffers(tiny, tmp_path):
 
 def _demo_rows_at_start(tiny) -> int:
     config = TrainConfig.from_overrides(tiny)
-    return len(reshil_recipes.RECIPES["res_hil"].build(config, progress=False).buffers.demo)
+    return len(recipes.resolve("res_hil")[0].build(config, progress=False).buffers.demo)
 
 
 def test_a_realtime_actor_reports_its_pacing(tiny, tmp_path):
@@ -56,7 +55,7 @@ def _broken_env():
 
 def test_an_actor_that_fails_raises_its_traceback_in_the_learner(tiny):
     config = TrainConfig.from_overrides(tiny)
-    setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
+    setup = recipes.resolve("res_hil")[0].build(config, progress=False)
     actor = ActorProcess(_broken_env, setup.policy, frames_per_batch=10, total_frames=20,
                          seed=0)
     with pytest.raises(RuntimeError, match="the robot is not plugged in"):
@@ -75,7 +74,7 @@ def test_a_person_in_the_loop_means_async_and_realtime_and_never_sync():
 
 def test_published_weights_reach_the_actor_between_batches(tiny):
     config = TrainConfig.from_overrides([*tiny, "exploration_noise=0"])
-    setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
+    setup = recipes.resolve("res_hil")[0].build(config, progress=False)
     actor = ActorProcess(setup.make_env, setup.policy, frames_per_batch=5, total_frames=40,
                          seed=0)
     batches = []

@@ -9,8 +9,7 @@ import torch
 from tensordict.nn import TensorDictModule
 
 import reshil_envs
-import reshil_recipes
-from reshil import keys, tasks, train
+from reshil import keys, recipes, tasks, train
 from reshil.config import TrainConfig
 
 TASK = "peg_in_hole_easy"
@@ -44,7 +43,7 @@ def _homing_actor() -> TensorDictModule:
 def _setup(tiny, batch: int) -> train.Setup:
     # hil_serl has a zero base (stateless, no matrix products), so with the homing actor
     # every executed action is computed the same way in both evaluations.
-    module, defaults = reshil_recipes.resolve("hil_serl")
+    module, defaults = recipes.resolve("hil_serl")
     config = TrainConfig.from_overrides([*tiny, "eval_episodes=5", f"eval_batch={batch}"],
                                         defaults)
     setup = module.build(config, progress=False)

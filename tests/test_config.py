@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 
-import reshil_recipes
+from reshil import recipes
 from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
 
 
@@ -107,12 +107,12 @@ def test_round_trip_through_the_saved_dict():
 
 
 def test_presets_are_a_few_flags_over_res_hil():
-    module, values = reshil_recipes.resolve("naive_res_hil")
-    assert module is reshil_recipes.RECIPES["res_hil"]
+    module, values = recipes.resolve("naive_res_hil")
+    assert module is recipes.resolve("res_hil")[0]
     assert values == {"zero_init": False, "lambda_int": 0.0, "lambda_bc": 0.0}
-    assert reshil_recipes.resolve("res_hil_no_zero_init")[1] == {"zero_init": False}
-    assert reshil_recipes.resolve("res_hil_no_shaping")[1] == {"lambda_int": 0.0}
-    assert reshil_recipes.resolve("res_hil_no_bc")[1] == {"lambda_bc": 0.0}
+    assert recipes.resolve("res_hil_no_zero_init")[1] == {"zero_init": False}
+    assert recipes.resolve("res_hil_no_shaping")[1] == {"lambda_int": 0.0}
+    assert recipes.resolve("res_hil_no_bc")[1] == {"lambda_bc": 0.0}
     with pytest.raises(ValueError, match=r"unknown recipe 'res_hill' \(did you mean "
-                                         r"'res_hil'\?\); recipes: res_hil, naive_res_hil"):
-        reshil_recipes.resolve("res_hill")
+                                         r"'res_hil'\?\); recipes: act, act_100, hil_serl, res_hil, naive_res_hil"):
+        recipes.resolve("res_hill")

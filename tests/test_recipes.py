@@ -10,12 +10,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-import reshil_recipes
-from reshil import cli, keys
+from reshil import cli, keys, recipes
 from reshil.config import TrainConfig
 from reshil.loss import SACLossNoEntropyBackup
 from reshil.networks import make_critic, make_gaussian_actor
-
 
 
 def _run(capsys, tmp_path, recipe, overrides):
@@ -29,7 +27,7 @@ def _run(capsys, tmp_path, recipe, overrides):
 
 
 def test_recipe_names_include_the_papers_rows():
-    names = reshil_recipes.recipe_names()
+    names = recipes.recipe_names()
     for name in ("res_hil", "naive_res_hil", "res_hil_no_zero_init", "res_hil_no_shaping",
                  "res_hil_no_bc", "act", "act_100", "resfit", "hil_serl"):
         assert name in names
@@ -45,8 +43,8 @@ def test_act_evaluates_the_frozen_base_on_the_schedule(tiny, tmp_path, capsys): 
 
 
 def test_act_100_is_act_with_100_demos():
-    module, values = reshil_recipes.resolve("act_100")
-    assert module is reshil_recipes.RECIPES["act"] and values["n_demos"] == 100
+    module, values = recipes.resolve("act_100")
+    assert module is recipes.resolve("act")[0] and values["n_demos"] == 100
 
 
 def test_resfit_trains_a_residual_with_n_step_returns_and_no_operator(
@@ -109,3 +107,54 @@ def test_sac_target_backs_the_entropy_up_only_when_asked(backup):
         targets.append(loss.qvalue_v2_loss(batch.clone())[0].detach())  # via the target
     assert torch.equal(targets[0], targets[1]) is (not backup)
     assert loss._alpha.item() == pytest.approx(torch.e ** 3)  # the actor's alpha is intact
+
+
+OWN_RECIPE = """\"\"\"A recipe of one's own: Res-HIL's wiring with other values.\"\"\"
+from reshil_recipes.res_hil import build
+
+DEFAULTS = {"lambda_bc": 0.1, "exploration_noise": 0.02}
+"""
+
+
+def test_a_recipe_outside_the_package_trains_by_module_path(tiny, tmp_path, capsys,
+                                                            monkeypatch):  # noqa: F811
+    package = tmp_path / "my_pkg"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "my_recipe.py").write_text(OWN_RECIPE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    module, values = recipes.resolve("my_pkg.my_recipe")
+    assert values == {"lambda_bc": 0.1, "exploration_noise": 0.02}
+    run_dir, rows, _ = _run(capsys, tmp_path, "my_pkg.my_recipe", tiny)
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["recipe"] == "my_pkg.my_recipe" and saved["config"]["lambda_bc"] == 0.1
+    assert int(rows[-1]["transitions"]) == 60
+    code = cli.main(["eval", "--task", "peg_in_hole_easy", "--policy", f"run:{run_dir}",
+                     "--episodes", "2", "--seed", "0", "--json", "--quiet"])
+    assert code == 0
+    assert json.loads(capsys.readouterr().out)["success_rate"] == float(rows[-1]["success_rate"])
+
+
+def test_a_module_that_is_not_a_recipe_is_refused_by_name(tmp_path, monkeypatch):
+    (tmp_path / "not_a_recipe.py").write_text("x = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(ValueError, match="not_a_recipe is not a recipe: it has no build"):
+        recipes.resolve("not_a_recipe")
+    with pytest.raises(ValueError, match="unknown recipe 'no_such.recipe'.*or a module path"):
+        recipes.resolve("no_such.recipe")
+    with pytest.raises(ValueError, match="no recipe module 'no_such.recipe' can be imported"):
+        recipes.load("no_such.recipe")
+
+
+def test_a_recipe_runs_as_a_script(tiny, tmp_path):  # noqa: F811
+    import os
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "reshil_recipes.res_hil", *tiny,
+                           "budget_transitions_override=30", "--out", str(tmp_path / "run"),
+                           "--quiet"], capture_output=True, text=True, timeout=600,
+                          cwd=tmp_path, env={**os.environ, "MUJOCO_GL": "egl"})
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "| res_hil, " in done.stdout and "RuntimeWarning" not in done.stderr
+    assert (tmp_path / "run" / "metrics.csv").is_file()

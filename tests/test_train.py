@@ -12,8 +12,7 @@ import pytest
 import torch
 
 import reshil
-import reshil_recipes
-from reshil import base_policy, cli, demos, files, train
+from reshil import base_policy, cli, demos, files, recipes, train
 from reshil.config import TrainConfig
 
 from conftest import TINY_ACT
@@ -221,7 +220,7 @@ def test_the_csv_logger_has_one_row_per_step_after_a_resume(tiny, tmp_path, caps
 
 def test_a_crash_while_checkpointing_keeps_the_last_good_one(tiny, tmp_path, monkeypatch):
     config = TrainConfig.from_overrides(tiny)
-    setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
+    setup = recipes.resolve("res_hil")[0].build(config, progress=False)
     folder = train.RunFolder(tmp_path)
     train._checkpoint(setup, folder, train.Counters(transitions=10), None)
 
@@ -238,7 +237,7 @@ def test_a_crash_while_checkpointing_keeps_the_last_good_one(tiny, tmp_path, mon
 
 def test_updates_reach_the_collection_policy(tiny):
     config = TrainConfig.from_overrides(tiny)
-    setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
+    setup = recipes.resolve("res_hil")[0].build(config, progress=False)
     setup.buffers.online.extend(setup.buffers.demo.sample(32))  # stored rows, online
     output_layer = setup.actor.module.mlp[-1]
     assert output_layer.weight.abs().max() == 0  # zero init
@@ -265,16 +264,16 @@ def test_your_own_demos_fill_the_demo_buffer_and_need_their_base(tiny, tmp_path)
     demos.collect("peg_in_hole_easy", episodes=1, seed=5, out=own)
     data, _ = demos.load_dataset(own)
     config = TrainConfig.from_overrides([*tiny, f"demos={own}"])
-    setup = reshil_recipes.RECIPES["res_hil"].build(config, progress=False)
+    setup = recipes.resolve("res_hil")[0].build(config, progress=False)
     assert len(setup.buffers.demo) == data.shape[0]
     no_base = [item for item in tiny if not item.startswith("base_checkpoint=")]
     with pytest.raises(ValueError, match="needs the base policy trained on them"):
-        reshil_recipes.RECIPES["res_hil"].build(
+        recipes.resolve("res_hil")[0].build(
             TrainConfig.from_overrides([*no_base, f"demos={own}"]), progress=False)
     other = tmp_path / "hard"
     demos.collect("peg_in_hole_hard", episodes=1, seed=0, out=other)
     with pytest.raises(ValueError, match="holds peg_in_hole_hard demonstrations"):
-        reshil_recipes.RECIPES["res_hil"].build(
+        recipes.resolve("res_hil")[0].build(
             TrainConfig.from_overrides([*tiny, f"demos={other}"]), progress=False)
 
 
