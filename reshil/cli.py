@@ -36,6 +36,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     from reshil import tasks
 
+    if args.task is None:
+        return _eval_run(args)
+    args.episodes = 50 if args.episodes is None else args.episodes
+    args.seed = 0 if args.seed is None else args.seed
     tasks.check_task_name(args.task)
     if args.policy not in tasks.POLICY_NAMES and not args.policy.startswith(("base:", "run:")):
         raise ValueError(f"unknown policy {args.policy!r}; valid policies: "
@@ -69,6 +73,31 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     width = max(len(name) for name, _ in rows)
     for name, value in rows:
         print(f"{name:<{width}}  {value}")
+    return 0
+
+
+def _eval_run(args: argparse.Namespace) -> int:
+    """``reshil eval --policy run:DIR`` with no ``--task``: the run's own recipe and
+    evaluation env (any recipe, reshil's tasks or not), no operator."""
+    import warnings
+
+    warnings.filterwarnings("ignore", category=DeprecationWarning,
+                            message=".*WeightUpdaterBase is deprecated.*")
+    from reshil import train
+
+    if not args.policy.startswith("run:"):
+        raise ValueError("give --task, or --policy run:RUN_DIR to evaluate a run in its own "
+                         "recipe's evaluation env")
+    if args.operator:
+        raise ValueError("--operator needs --task (a run's own evaluation has no operator)")
+    summary = train.evaluate_run(args.policy.removeprefix("run:"), episodes=args.episodes,
+                                 seed=args.seed, progress=not args.quiet)
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    width = max(map(len, summary))
+    for name, value in summary.items():
+        print(f"{name:<{width}}  {'-' if value is None else value}")
     return 0
 
 
@@ -362,7 +391,11 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
         description="Evaluate a policy on a fixed list of initial configurations of a task. "
                     "The list is derived from --seed and is the same for every policy, so "
                     "results are comparable across policies and methods.")
-    eval_parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
+    eval_parser.add_argument("--task", help="task name (see `reshil tasks`); without it, "
+                                            "--policy run:RUN_DIR is evaluated in its own "
+                                            "recipe's evaluation env (any recipe, reshil's "
+                                            "tasks or not; the run's episodes and seed "
+                                            "unless given)")
     eval_parser.add_argument(
         "--policy", required=True,
         help="expert (scripted, privileged state), random (uniform actions), zero "
@@ -372,11 +405,13 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
         "--operator", choices=["sim"], default=None,
         help="put the simulated operator in the loop: it takes over when the motion is "
              "likely to fail and releases once the task is recoverable")
-    eval_parser.add_argument("--episodes", type=_positive, default=50,
-                             help="number of episodes (default: 50, the paper's protocol)")
-    eval_parser.add_argument("--seed", type=_seed, default=0,
+    eval_parser.add_argument("--episodes", type=_positive, default=None,
+                             help="number of episodes (default: 50, the paper's protocol; "
+                                  "a run's own evaluation: its eval_episodes)")
+    eval_parser.add_argument("--seed", type=_seed, default=None,
                              help="fixes the initial configurations, the random policy and "
-                                  "the operator (default: 0)")
+                                  "the operator (default: 0; a run's own evaluation: its "
+                                  "eval_seed)")
     eval_parser.add_argument("--json", action="store_true",
                              help="print one JSON object: episodes, success_rate, "
                                   "mean_cycle_time_s, intervention_ratio, mean_return, "

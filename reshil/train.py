@@ -207,6 +207,11 @@ class Setup:
         checkpoint replays it on resume, so a resumed run continues exactly (sync mode).
       policy_file: what ``policy.pt`` holds besides the actor weights (base checkpoint,
         sizes), so ``reshil eval --policy run:DIR`` can rebuild the policy.
+      success_key: the evaluation env's success flag, read at each episode's last step
+        (reshil's tasks write ``("next", "success")``); None for a task with none, whose
+        ``success_rate`` and ``mean_cycle_time_s`` are then empty.
+      episode_start: None for a collection env whose episode cannot be replayed: a resumed
+        run then starts a new episode at the checkpoint (as async mode does).
     """
 
     env: EnvBase | None
@@ -222,6 +227,7 @@ class Setup:
     device: torch.device = torch.device("cpu")
     make_env: Callable[[], EnvBase] | None = None
     episode_start: Callable[[], dict[str, tuple]] | None = None
+    success_key: tuple | str | None = ("next", "success")
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -244,7 +250,8 @@ def evaluate_actor(setup: Setup, *, residual: bool = True) -> dict:
                 cycle_steps.append(steps)
             residual_sum += abs_residual_sum
             residual_count += residual_entries
-    return {"success_rate": successes / len(setup.eval_configs),
+    known = setup.success_key is not None
+    return {"success_rate": successes / len(setup.eval_configs) if known else None,
             "mean_cycle_time_s": (float(np.mean(cycle_steps)) / CONTROL_HZ
                                   if cycle_steps else None),
             "mean_abs_residual": residual_sum / max(residual_count, 1)}
@@ -272,7 +279,8 @@ def _episodes(setup: Setup, act: Callable):
         rollout = setup.eval_env.rollout(max_steps=100_000, policy=act, auto_reset=True,
                                          break_when_any_done=True)
         residuals = rollout.get(keys.ACTION_RESIDUAL)
-        yield (bool(rollout[-1]["next", "success"]), rollout.shape[0],
+        success = setup.success_key is not None and bool(rollout[-1][setup.success_key])
+        yield (success, rollout.shape[0],
                float(residuals.abs().sum()), residuals.numel())
 
 
@@ -299,7 +307,8 @@ def _batched_episodes(setup: Setup, act: Callable, max_steps: int = 100_000):
                 active, td.get(keys.ACTION_RESIDUAL).abs().sum(-1).double(), 0.0)
             steps += active.long()
             done = td.get(("next", keys.DONE)).reshape(-1) & active
-            success |= td.get(("next", "success")).reshape(-1) & done
+            if setup.success_key is not None:
+                success |= td.get(setup.success_key).reshape(-1) & done
             active &= ~done
             if not active.any():
                 break
@@ -310,6 +319,38 @@ def _batched_episodes(setup: Setup, act: Callable, max_steps: int = 100_000):
         for row in range(len(wave)):
             yield (bool(success[row]), int(steps[row]), float(abs_residual[row]),
                    int(steps[row]) * width)
+
+
+def evaluate_run(run_dir: str | pathlib.Path, *, episodes: int | None = None,
+                 seed: int | None = None, progress: bool = False) -> dict:
+    """A run's final policy (``RUN_DIR/policy.pt``) evaluated as its training evaluated it:
+    its recipe rebuilt from ``config.json`` (``reshil.recipes``), the actor's weights
+    loaded, and ``evaluate_actor`` on the recipe's evaluation env, ``episodes`` fixed
+    configurations of ``seed`` (the run's ``eval_episodes`` and ``eval_seed`` when
+    omitted). Works for any recipe, reshil's tasks or not."""
+    from reshil import recipes
+
+    folder = RunFolder(run_dir)
+    saved = folder.read_config()
+    module, _ = recipes.resolve(saved["recipe"])
+    config = TrainConfig.from_dict(saved["config"])
+    changes = {"eval_episodes": episodes, "eval_seed": seed}
+    config = TrainConfig.from_dict({**config.to_dict(), **{name: value for name, value in
+                                                         changes.items() if value is not None}})
+    policy_path = folder.path / "policy.pt"
+    if not policy_path.is_file():
+        raise FileNotFoundError(f"{folder.path} holds no policy.pt (is it a training run?)")
+    policy = files.load_weights(policy_path, what="run policy")
+    if not isinstance(policy, dict) or policy.get("format") != POLICY_FORMAT or \
+            not isinstance(policy.get("actor"), dict):
+        raise files.DataFileError(f"{policy_path} is not a reshil run policy with an actor")
+    setup = module.build(config, progress=progress)
+    from reshil.base_policy import check_state_dict
+
+    check_state_dict(setup.actor, policy["actor"], policy_path)
+    setup.actor.load_state_dict(policy["actor"])
+    return {"recipe": saved["recipe"], "task": config.task, "episodes": config.eval_episodes,
+            "transitions": policy.get("transitions"), **evaluate_actor(setup)}
 
 
 # ---------------------------------------------------------------------------- run folder
@@ -519,7 +560,8 @@ class RunFolder:
             values = [np.nan if row.get(column) is None else row[column] for row in rows]
             figure, axes = pyplot.subplots(figsize=(5, 3.2))
             axes.plot(minutes, values, marker="o", label=title)
-            if column == "success_rate":  # the starting level, dashed as the paper's ACT lines
+            if column == "success_rate" and rows[0][column] is not None:
+                # the starting level, dashed as the paper's ACT lines
                 axes.axhline(rows[0][column], linestyle="--", color="grey",
                              label="at the start of training")
             axes.set_xlabel("training time (simulated minutes at 7 Hz)")
@@ -652,8 +694,8 @@ class Collection:
     def state(self) -> dict | None:
         """The running episode: its generators' start states and its actions so far (None
         before the first reset)."""
-        if self.carrier is None:
-            return None
+        if self.carrier is None or self.setup.episode_start is None:
+            return None  # not started, or an env that cannot replay its episode
         start = self.setup.episode_start()
         shape = self.setup.env.full_action_spec[keys.ACTION].shape
         return {"start": {name: _random_state_to_tensors(_generator(state))
@@ -733,7 +775,7 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
         _checkpoint(setup, folder, counters, collection)
         counters.checkpoint_s += time.perf_counter() - clock
         folder.write_timing(counters, time.perf_counter() - started)
-        live["success"] = f"{row['success_rate']:.0%}"
+        live["success"] = _percent(row["success_rate"])
 
     bar = tqdm(total=budget, initial=counters.transitions, unit="transition",
                desc=f"{recipe} {config.task} seed {config.seed}", disable=not progress)
@@ -996,6 +1038,10 @@ def make_logger(kind: str, run_dir: str | pathlib.Path, recipe: str):
     return get_logger(kind, logger_name=str(log_dir), experiment_name=recipe)
 
 
+def _percent(value: float | None) -> str:
+    return "-" if value is None else f"{value:.0%}"
+
+
 def results_table(setup: Setup, config: TrainConfig, rows: list[dict], *, recipe: str) -> str:
     """The base policy against the trained run, as a markdown table: success and mean
     cycle time on the fixed evaluation configurations (no operator, no noise), and the
@@ -1006,7 +1052,7 @@ def results_table(setup: Setup, config: TrainConfig, rows: list[dict], *, recipe
         cycle = final["mean_cycle_time_s"]
         return "\n".join([
             f"| {config.task}, seed {config.seed} | success | cycle time (s) |", "|---|---|---|",
-            f"| {recipe} (frozen, ACT-{demos}) | {final['success_rate']:.0%} | "
+            f"| {recipe} (frozen, ACT-{demos}) | {_percent(final['success_rate'])} | "
             f"{'-' if cycle is None else f'{cycle:.2f}'} |"])
     if demos is None:
         base, base_label = rows[0], "at the start (no base policy)"
@@ -1020,7 +1066,7 @@ def results_table(setup: Setup, config: TrainConfig, rows: list[dict], *, recipe
     def cells(row: dict, ratio: float | None, when: str) -> str:
         cycle = row["mean_cycle_time_s"]
         shown_ratio = "-" if ratio is None else f"{ratio:.3f} ({when})"
-        return (f"{row['success_rate']:.0%} | {'-' if cycle is None else f'{cycle:.2f}'} | "
+        return (f"{_percent(row['success_rate'])} | {'-' if cycle is None else f'{cycle:.2f}'} | "
                 f"{shown_ratio}")
 
     minutes = final["simulated_minutes"]

@@ -158,3 +158,21 @@ def test_a_recipe_runs_as_a_script(tiny, tmp_path):  # noqa: F811
     assert done.returncode == 0, done.stderr[-2000:]
     assert "| res_hil, " in done.stdout and "RuntimeWarning" not in done.stderr
     assert (tmp_path / "run" / "metrics.csv").is_file()
+
+
+def test_a_recipe_on_another_env_trains_and_evaluates_through_the_cli(tmp_path, capsys,
+                                                                      monkeypatch):
+    """Pendulum-v1 (gymnasium): no success signal, a 1-D action, none of reshil's tasks."""
+    import pathlib
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).parent))
+    run_dir, rows, out = _run(capsys, tmp_path, "pendulum_recipe", ["seed=1"])
+    assert [int(row["transitions"]) for row in rows] == [0, 400]
+    assert int(rows[-1]["updates"]) > 0 and float(rows[-1]["loss_qvalue"]) > 0
+    assert rows[-1]["success_rate"] == "" and "| pendulum_recipe, " in out
+    code = cli.main(["eval", "--policy", f"run:{run_dir}", "--json", "--quiet"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["task"] == "Pendulum-v1" and summary["success_rate"] is None
+    # the same evaluation as the run's last row: the same configurations, the same actor
+    assert summary["mean_abs_residual"] == float(rows[-1]["mean_abs_residual"]) > 0
