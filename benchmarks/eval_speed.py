@@ -22,7 +22,7 @@ import time
 
 import torch
 
-from reshil import recipes, train
+from reshil import evaluation, recipes, train
 from reshil.config import TrainConfig
 
 
@@ -52,7 +52,7 @@ def main() -> None:
     for _ in range(args.repeats):  # interleaved: every batch size sees the same load
         for batch, setup in setups.items():
             start = time.perf_counter()
-            results[batch] = train.evaluate_actor(setup)
+            results[batch] = evaluation.evaluate_actor(setup)
             seconds[batch].append(time.perf_counter() - start)
     first = args.batches[0]
     rows = [{"eval_batch": batch, "seconds": statistics.median(seconds[batch]),

@@ -24,7 +24,7 @@ import time
 
 from tqdm import tqdm
 
-from reshil import files, train
+from reshil import files, run_folder
 
 TASK = "peg_in_hole_easy"
 
@@ -99,8 +99,8 @@ def soak(command: list[str], resume: list[str], run: pathlib.Path, kills: int,
 
 
 def compare(run: pathlib.Path, reference: pathlib.Path) -> dict:
-    state, folder = train.RunFolder(run).load_checkpoint()
-    ref_state, ref_folder = train.RunFolder(reference).load_checkpoint()
+    state, folder = run_folder.RunFolder(run).load_checkpoint()
+    ref_state, ref_folder = run_folder.RunFolder(reference).load_checkpoint()
     buffers_equal = True
     for name in ("online", "demo"):
         rows = files.load_memmap(folder / "buffers" / name / "rows", what=name)

@@ -34,7 +34,7 @@ import time
 from reshil import files
 from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
 from reshil.grid import execute
-from reshil.train import RunFolder
+from reshil.run_folder import RunFolder
 
 LABELS = {
     "act": "ACT (20 demos)", "act_100": "ACT (100 demos)", "hil_serl": "HIL-SERL",

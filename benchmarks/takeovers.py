@@ -16,12 +16,12 @@ from __future__ import annotations
 import argparse
 import pathlib
 
-from reshil import files, keys, train
+from reshil import files, keys, run_folder, train
 from reshil.config import TRANSITIONS_PER_MINUTE
 
 
 def windows(run_dir: pathlib.Path, window_minutes: float) -> list[dict]:
-    checkpoint = train.RunFolder(run_dir).latest_checkpoint()
+    checkpoint = run_folder.RunFolder(run_dir).latest_checkpoint()
     if checkpoint is None:
         raise SystemExit(f"{run_dir} holds no checkpoint")
     rows = files.load_memmap(checkpoint / "buffers" / "online" / "rows",

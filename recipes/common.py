@@ -17,7 +17,7 @@ from torchrl.envs import Compose, TransformedEnv
 
 from reshil import base_policy, demos, keys, tasks
 from reshil.buffers import label_demonstrations
-from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
+from reshil.config import CONTROL_HZ, TrainConfig
 from reshil.realtime import RealTimePacing
 from reshil.shaping import InterventionRewardTransform, ShapingConfig
 from reshil.storing import STORED_KEYS
@@ -155,7 +155,7 @@ class CollectionEnv:
         operator = make_operator(self.config, env)
         transforms = [InterventionTransform([operator]), ResidualActionTransform(self.make_base())]
         if self.config.is_realtime():  # last: its inverse (the wait) runs first
-            transforms.append(RealTimePacing(TRANSITIONS_PER_MINUTE / 60))
+            transforms.append(RealTimePacing(CONTROL_HZ))
         transforms.append(TransitionCounter())
         env.append_transform(Compose(*transforms))
         return env, operator

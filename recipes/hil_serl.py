@@ -32,7 +32,8 @@ from reshil.config import TrainConfig
 from reshil.loss import SACLossNoEntropyBackup
 from reshil.networks import make_critic, make_gaussian_actor
 from reshil.storing import StoredLayout, on_extend
-from reshil.train import SACLearner, Setup, resolve_device, seed_everything
+from reshil.learners import resolve_device, SACLearner, seed_everything
+from reshil.train import Setup
 
 from .common import demo_dataset, demo_transitions, envs, run_as_script, shaping
 

@@ -22,7 +22,8 @@ from reshil.loss import TD3BCResidualLoss
 from reshil.networks import make_critic, make_residual_actor
 from reshil.nstep import NStepTransform, n_step_transitions
 from reshil.storing import StoredLayout, on_extend
-from reshil.train import Setup, TD3Learner, resolve_device, seed_everything
+from reshil.learners import resolve_device, seed_everything, TD3Learner
+from reshil.train import Setup
 
 from .common import (FrozenBase, demo_transitions, envs, frozen_base, nobody, resolve_base,
                      run_as_script, shaping)

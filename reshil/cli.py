@@ -83,15 +83,16 @@ def _eval_run(args: argparse.Namespace) -> int:
 
     warnings.filterwarnings("ignore", category=DeprecationWarning,
                             message=".*WeightUpdaterBase is deprecated.*")
-    from reshil import train
+    from reshil import evaluation
 
     if not args.policy.startswith("run:"):
         raise ValueError("give --task, or --policy run:RUN_DIR to evaluate a run in its own "
                          "recipe's evaluation env")
     if args.operator:
         raise ValueError("--operator needs --task (a run's own evaluation has no operator)")
-    summary = train.evaluate_run(args.policy.removeprefix("run:"), episodes=args.episodes,
-                                 seed=args.seed, progress=not args.quiet)
+    summary = evaluation.evaluate_run(args.policy.removeprefix("run:"),
+                                      episodes=args.episodes, seed=args.seed,
+                                      progress=not args.quiet)
     if args.json:
         print(json.dumps(summary))
         return 0
@@ -221,7 +222,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                             message=".*WeightUpdaterBase is deprecated.*")
     import torch
 
-    from reshil import files, recipes, train
+    from reshil import files, recipes, report, run_folder, train
     from reshil.config import TrainConfig
 
     if args.resume:
@@ -229,7 +230,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             raise ValueError("--resume RUN_DIR continues a run with its saved recipe, config "
                              "and folder; give no recipe, key=value, --out or --overwrite "
                              "with it")
-        folder = train.RunFolder(args.resume)
+        folder = run_folder.RunFolder(args.resume)
         saved = folder.read_config()
         recipe, run_dir = saved["recipe"], pathlib.Path(args.resume)
         module, _ = recipes.resolve(recipe)
@@ -246,7 +247,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         run_dir = pathlib.Path(args.out or f"runs/train/{recipe}-{config.task}-seed{config.seed}")
         if args.print_config:
             return _print_config(recipe, config, run_dir)
-        folder = train.RunFolder(run_dir)
+        folder = run_folder.RunFolder(run_dir)
         files.check_output_folder(run_dir)
         if folder.holds_run() and not args.overwrite:
             raise FileExistsError(f"{run_dir} holds a run; continue it with --resume {run_dir}, "
@@ -254,7 +255,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if folder.holds_foreign_files():
             raise FileExistsError(f"{run_dir} holds files that are not a reshil run; give "
                                   "another --out (--overwrite replaces only a run)")
-    train.check_logger(config.logger)
+    run_folder.check_logger(config.logger)
     torch.set_num_threads(config.threads)  # the env and the learner share the cores
     replace = not args.resume and args.overwrite and folder.holds_run()
     if replace:
@@ -266,10 +267,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
             files.remove(run_dir)
     finally:
         folder.unlock()
-    logger = train.make_logger(config.logger, run_dir, recipe)
+    logger = run_folder.make_logger(config.logger, run_dir, recipe)
     rows = train.train(setup, config, run_dir, recipe=recipe, resume=bool(args.resume),
                        logger=logger, progress=not args.quiet)
-    print(train.results_table(setup, config, rows, recipe=recipe))
+    print(report.results_table(setup, config, rows, recipe=recipe))
     print(f"\nrun folder: {run_dir}\nplots: {run_dir / 'success_rate.png'}, "
           f"{run_dir / 'intervention_ratio.png'}")
     return 0

@@ -23,7 +23,8 @@ import pathlib
 import typing
 from typing import Any, Literal
 
-TRANSITIONS_PER_MINUTE = 420  # 7 Hz control: the paper counts its budgets in minutes
+CONTROL_HZ = 7  # the paper's control rate (reshil.tasks checks the tasks run at it)
+TRANSITIONS_PER_MINUTE = CONTROL_HZ * 60  # the paper counts its budgets in minutes
 PERSON_OPERATORS = ("keyboard", "spacemouse", "gamepad")  # a person at a device
 # The paper's budgets: 20 simulated minutes on peg-in-hole easy, 45 on every other task.
 PAPER_BUDGET_MINUTES = {"peg_in_hole_easy": 20.0}

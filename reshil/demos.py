@@ -21,7 +21,6 @@ file's size and checksum, and loading checks them (``reshil.files``).
 from __future__ import annotations
 
 import datetime
-import json
 import os
 import pathlib
 from typing import Callable

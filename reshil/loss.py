@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torchrl.objectives import SACLoss, TD3Loss, ValueEstimators
 

@@ -35,6 +35,14 @@ from torchrl.envs import (CatTensors, Compose, DoubleToFloat, SerialEnv,  # noqa
 from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.libs.dm_control import DMControlWrapper  # noqa: E402
 
+from reshil import config as _config  # noqa: E402
+
+# The training clock (budgets in simulated minutes, cycle times, 7 Hz pacing) is the
+# tasks' control rate; one number, checked where both are known.
+if CONTROL_HZ != _config.CONTROL_HZ:
+    raise ImportError(f"reshil_envs steps at {CONTROL_HZ} Hz but reshil.config counts "
+                      f"{_config.CONTROL_HZ} Hz")
+
 OBSERVATION_KEY = "observation"
 INFO_KEYS = ("success", "failure_reason")  # written next to the observation, not inside it
 

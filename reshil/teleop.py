@@ -24,10 +24,9 @@ import numpy as np
 from reshil.devices import (DeviceDisconnected, DeviceOperator, DeviceState, DeviceUnavailable,
                             Gamepad, Keyboard, SpaceMouse, gamepad_mapping, keyboard_mapping,
                             spacemouse_mapping)
-from reshil.config import TRANSITIONS_PER_MINUTE
+from reshil.config import CONTROL_HZ
 from reshil.realtime import Ticker
 
-CONTROL_HZ = TRANSITIONS_PER_MINUTE / 60  # the paper's 7 Hz
 DEVICES = ("keyboard", "spacemouse", "gamepad")
 
 

@@ -1,183 +1,38 @@
-"""The online training loop, its run folder, checkpoints and evaluation.
+"""The online training loop: ``train(setup, config, run_dir)``.
 
-``train(setup, config, run_dir)`` reads top to bottom in the order it runs: collect a batch
-with TorchRL's collector (exploration noise on the residual, the operator in the loop),
-shape the rewards, store both buffers, update at ``utd_ratio`` (critic step, delayed actor
-step, target update), and at every evaluation point evaluate, log and checkpoint.
+It reads top to bottom in the order it runs: collect a batch (exploration noise on the
+residual, the operator in the loop), store it (the buffers' transforms make stored rows of
+it: layout, reward shaping, n-step), update at ``utd_ratio`` (the recipe's learner), and
+at every evaluation point evaluate (``reshil.evaluation``), log, write the run folder
+(``reshil.run_folder``) and checkpoint. A resumed run goes on exactly as the one that
+never stopped (``Collection``, ``_restore``).
 
 What is trained and how it is wired (env, base policy, actor, loss) is a recipe's job
-(``recipes/``); this module only runs it.
-
-The run folder::
-
-    RUN_DIR/config.json        the resolved config, with the recipe's name and the library
-                               versions (``reshil.library_versions()``)
-    RUN_DIR/metrics.csv        one row per evaluation point (METRIC_COLUMNS)
-    RUN_DIR/timing.json        where the wall time went: collecting (stepping the env,
-                               shaping, storing), updating, evaluating, checkpointing
-    RUN_DIR/success_rate.png, intervention_ratio.png   against simulated minutes
-    RUN_DIR/policy.pt          the latest policy (base checkpoint path + residual actor)
-    RUN_DIR/checkpoints/LATEST the name of the last complete checkpoint
-    RUN_DIR/checkpoints/NAME/  state.pt (networks, optimisers, targets, counters, RNG
-                               states) and buffers/ (both replay buffers)
-    RUN_DIR/logs/              TorchRL logger output (CSV by default)
+(``reshil.recipes``); this module only runs it.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
-import os
 import pathlib
 import random
-import re
 import time
 from typing import Callable
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torch import nn
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
-from torchrl.objectives import SoftUpdate
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-import reshil
 from reshil import files, keys
 from reshil.buffers import PairedReplayBuffer
 from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
-from reshil.storing import STORED_KEYS
-
-# 2: the rows the buffer's transforms hold back are in the buffer's dump (transform.pt)
-STATE_FORMAT = "reshil-train-2"
-POLICY_FORMAT = "reshil-residual-1"
-CONTROL_HZ = TRANSITIONS_PER_MINUTE / 60
-
-METRIC_COLUMNS = [
-    "transitions", "simulated_minutes", "wall_s", "updates", "episodes",
-    "success_rate", "mean_cycle_time_s", "intervention_ratio", "intervention_ratio_window",
-    "episodes_window", "taken_over_window", "mean_abs_residual", "loss_qvalue", "loss_actor",
-    "loss_actor_rl", "loss_actor_residual", "loss_actor_bc", "loss_alpha", "alpha",
-]
-LOSS_TERMS = ("loss_qvalue", "loss_actor", "loss_actor_rl", "loss_actor_residual",
-              "loss_actor_bc", "loss_alpha", "alpha")
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} asked for, but no CUDA device is available")
-    return device
-
-
-def seed_everything(seed: int) -> None:
-    """Seeds torch, numpy and random: a recipe calls it before building anything, so network
-    initialisation, exploration noise and sampling follow ``seed``."""
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
-    random.seed(seed)
-
-
-class TD3Learner:
-    """The update of a TD3-family loss: a critic step every update, an actor step and a
-    soft target update every ``policy_delay`` updates (after ``critic_warmup_updates``
-    critic-only ones), each with its gradient-norm clip.
-
-    The optimisers hold the loss's parameter lists (``convert_to_functional`` copies the
-    critics: optimising the module passed in would train nothing).
-    """
-
-    def __init__(self, loss, config: TrainConfig) -> None:
-        self.loss = loss
-        self.config = config
-        self.actor_params = list(loss.actor_network_params.values(True, True))
-        self.critic_params = list(loss.qvalue_network_params.values(True, True))
-        self.actor_optimizer = _adam(self.actor_params, config.actor_lr, config)
-        self.critic_optimizer = _adam(self.critic_params, config.critic_lr, config)
-        self.target_updater = SoftUpdate(loss, tau=config.tau)
-        self.updates = 0
-
-    _optimizers = ("actor_optimizer", "critic_optimizer")
-
-    def update(self, batch: TensorDictBase) -> dict[str, float]:
-        # Critic step: both critics regress on the (shaped) TD target.
-        loss_qvalue, _ = self.loss.value_loss(batch)
-        _step(self.critic_optimizer, loss_qvalue, self.critic_params,
-              self.config.grad_clip_critic)
-        terms = {"loss_qvalue": float(loss_qvalue.detach())}
-        self.updates += 1
-        # Delayed actor step (after the critic's warm-up) and target update.
-        if self.updates % self.config.policy_delay == 0:
-            if self.updates > self.config.critic_warmup_updates:
-                loss_actor, metadata = self.loss.actor_loss(batch)
-                _step(self.actor_optimizer, loss_actor, self.actor_params,
-                      self.config.grad_clip_actor)
-                terms["loss_actor"] = float(loss_actor.detach())
-                for name in ("loss_actor_rl", "loss_actor_residual", "loss_actor_bc"):
-                    terms[name] = float(metadata[name])
-            self.target_updater.step()
-        return terms
-
-    def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(), "updates": self.updates,
-                **{name: getattr(self, name).state_dict() for name in self._optimizers}}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss"])
-        for name in self._optimizers:
-            getattr(self, name).load_state_dict(state[name])
-        self.updates = state["updates"]
-
-
-def _adam(params: list, lr: float, config: TrainConfig) -> torch.optim.Adam:
-    # fused=False is PyTorch's CPU default, the per-tensor loop (foreach=None picks it).
-    return torch.optim.Adam(params, lr=lr, fused=config.fused_adam or None)
-
-
-def _step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params: list,
-          clip: float | None) -> None:
-    """One optimiser step on ``loss``, its gradient norm clipped to ``clip`` first."""
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    if clip is not None:
-        nn.utils.clip_grad_norm_(params, clip)
-    optimizer.step()
-
-
-class SACLearner(TD3Learner):
-    """The update of a SAC loss (``reshil.loss.SACLossNoEntropyBackup``): a critic step and
-    a soft target update every update, an actor and a temperature step every
-    ``policy_delay`` updates (HIL-SERL's critic-to-actor ratio), the networks' gradient
-    norms clipped as in ``TD3Learner``."""
-
-    _optimizers = ("actor_optimizer", "critic_optimizer", "alpha_optimizer")
-
-    def __init__(self, loss, config: TrainConfig) -> None:
-        super().__init__(loss, config)
-        self.alpha_optimizer = _adam([loss.log_alpha], config.actor_lr, config)
-
-    def update(self, batch: TensorDictBase) -> dict[str, float]:
-        loss_qvalue, _ = self.loss.qvalue_v2_loss(batch)
-        _step(self.critic_optimizer, loss_qvalue, self.critic_params,
-              self.config.grad_clip_critic)
-        self.target_updater.step()
-        terms = {"loss_qvalue": float(loss_qvalue.detach())}
-        self.updates += 1
-        if self.updates % self.config.policy_delay == 0 and \
-                self.updates > self.config.critic_warmup_updates:
-            loss_actor, metadata = self.loss.actor_loss(batch)
-            _step(self.actor_optimizer, loss_actor, self.actor_params,
-                  self.config.grad_clip_actor)
-            loss_alpha = self.loss.alpha_loss(metadata["log_prob"]).mean()
-            _step(self.alpha_optimizer, loss_alpha, [self.loss.log_alpha], None)
-            terms.update(loss_actor=float(loss_actor.detach()),
-                         loss_alpha=float(loss_alpha.detach()),
-                         alpha=float(self.loss.log_alpha.detach().exp()))
-        return terms
+from reshil.evaluation import evaluate_actor
+from reshil.learners import LOSS_TERMS, SACLearner, TD3Learner
+from reshil.report import percent
+from reshil.run_folder import POLICY_FORMAT, STATE_FORMAT, RunFolder, drop_logged_after
 
 
 @dataclasses.dataclass
@@ -230,130 +85,6 @@ class Setup:
     success_key: tuple | str | None = ("next", "success")
 
 
-# ---------------------------------------------------------------------------- evaluation
-
-def evaluate_actor(setup: Setup, *, residual: bool = True) -> dict:
-    """Success rate, mean cycle time (successes, s at 7 Hz) and mean |a_res| of the actor
-    without exploration noise and without the operator, on ``setup.eval_configs``.
-    ``residual=False`` evaluates the base policy alone (a zero residual).
-
-    A batched ``eval_env`` (``eval_batch`` > 1) runs the configurations in waves of its
-    batch size, one per sub-env, stepping only the sub-envs whose episode is still going
-    (TorchRL's partial steps); an unbatched one runs them one after another."""
-    episodes = _batched_episodes if setup.eval_env.batch_size else _episodes
-    act = _evaluation_policy(setup, residual=residual)
-    successes, cycle_steps, residual_sum, residual_count = 0, [], 0.0, 0
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for success, steps, abs_residual_sum, residual_entries in episodes(setup, act):
-            if success:
-                successes += 1
-                cycle_steps.append(steps)
-            residual_sum += abs_residual_sum
-            residual_count += residual_entries
-    known = setup.success_key is not None
-    return {"success_rate": successes / len(setup.eval_configs) if known else None,
-            "mean_cycle_time_s": (float(np.mean(cycle_steps)) / CONTROL_HZ
-                                  if cycle_steps else None),
-            "mean_abs_residual": residual_sum / max(residual_count, 1)}
-
-
-def _evaluation_policy(setup: Setup, *, residual: bool = True) -> Callable:
-    """The actor as the evaluation env's policy: its residual is the env's ``action``
-    (zeroed with ``residual=False``)."""
-
-    def act(td: TensorDictBase) -> TensorDictBase:
-        out = setup.actor(td.to(setup.device)).to("cpu")
-        if not residual:
-            out.set(keys.ACTION_RESIDUAL, torch.zeros_like(out.get(keys.ACTION_RESIDUAL)))
-        out.set(keys.ACTION, out.get(keys.ACTION_RESIDUAL))
-        return out
-
-    return act
-
-
-def _episodes(setup: Setup, act: Callable):
-    """(success, steps, sum of |a_res|, entries of a_res) of each evaluation episode, one
-    after another."""
-    for config in setup.eval_configs:
-        setup.set_configs([config])
-        rollout = setup.eval_env.rollout(max_steps=100_000, policy=act, auto_reset=True,
-                                         break_when_any_done=True)
-        residuals = rollout.get(keys.ACTION_RESIDUAL)
-        success = setup.success_key is not None and bool(rollout[-1][setup.success_key])
-        yield (success, rollout.shape[0],
-               float(residuals.abs().sum()), residuals.numel())
-
-
-def _batched_episodes(setup: Setup, act: Callable, max_steps: int = 100_000):
-    """(success, steps, sum of |a_res|, entries of a_res) of each evaluation episode, a
-    wave of episodes side by side: one per sub-env, a finished one no longer stepped (its
-    ``_step`` is False)."""
-    env = setup.eval_env
-    size = env.batch_size[0]
-    configs = setup.eval_configs
-    for start in range(0, len(configs), size):
-        wave = configs[start:start + size]
-        setup.set_configs(wave)
-        active = torch.arange(size) < len(wave)  # a short last wave leaves sub-envs idle
-        steps = torch.zeros(size, dtype=torch.long)
-        success = torch.zeros(size, dtype=torch.bool)
-        abs_residual = torch.zeros(size, dtype=torch.float64)
-        td = env.reset()
-        for _ in range(max_steps):
-            td = act(td)
-            td.set("_step", active.clone())
-            td = env.step(td)
-            abs_residual += torch.where(  # summed per step, as the rollout's sum does
-                active, td.get(keys.ACTION_RESIDUAL).abs().sum(-1).double(), 0.0)
-            steps += active.long()
-            done = td.get(("next", keys.DONE)).reshape(-1) & active
-            if setup.success_key is not None:
-                success |= td.get(setup.success_key).reshape(-1) & done
-            active &= ~done
-            if not active.any():
-                break
-            td = step_mdp(td)
-        else:
-            raise RuntimeError(f"evaluation episodes still running after {max_steps} steps")
-        width = td.get(keys.ACTION_RESIDUAL).shape[-1]
-        for row in range(len(wave)):
-            yield (bool(success[row]), int(steps[row]), float(abs_residual[row]),
-                   int(steps[row]) * width)
-
-
-def evaluate_run(run_dir: str | pathlib.Path, *, episodes: int | None = None,
-                 seed: int | None = None, progress: bool = False) -> dict:
-    """A run's final policy (``RUN_DIR/policy.pt``) evaluated as its training evaluated it:
-    its recipe rebuilt from ``config.json`` (``reshil.recipes``), the actor's weights
-    loaded, and ``evaluate_actor`` on the recipe's evaluation env, ``episodes`` fixed
-    configurations of ``seed`` (the run's ``eval_episodes`` and ``eval_seed`` when
-    omitted). Works for any recipe, reshil's tasks or not."""
-    from reshil import recipes
-
-    folder = RunFolder(run_dir)
-    saved = folder.read_config()
-    module, _ = recipes.resolve(saved["recipe"])
-    config = TrainConfig.from_dict(saved["config"])
-    changes = {"eval_episodes": episodes, "eval_seed": seed}
-    config = TrainConfig.from_dict({**config.to_dict(), **{name: value for name, value in
-                                                         changes.items() if value is not None}})
-    policy_path = folder.path / "policy.pt"
-    if not policy_path.is_file():
-        raise FileNotFoundError(f"{folder.path} holds no policy.pt (is it a training run?)")
-    policy = files.load_weights(policy_path, what="run policy")
-    if not isinstance(policy, dict) or policy.get("format") != POLICY_FORMAT or \
-            not isinstance(policy.get("actor"), dict):
-        raise files.DataFileError(f"{policy_path} is not a reshil run policy with an actor")
-    setup = module.build(config, progress=progress)
-    from reshil.base_policy import check_state_dict
-
-    check_state_dict(setup.actor, policy["actor"], policy_path)
-    setup.actor.load_state_dict(policy["actor"])
-    return {"recipe": saved["recipe"], "task": config.task, "episodes": config.eval_episodes,
-            "transitions": policy.get("transitions"), **evaluate_actor(setup)}
-
-
-# ---------------------------------------------------------------------------- run folder
 
 def _random_state_to_tensors(state: np.random.RandomState) -> dict:
     name, key, position, has_gauss, cached = state.get_state()
@@ -366,227 +97,6 @@ def _random_state_from_tensors(state: np.random.RandomState, saved: dict) -> Non
                      saved["position"], saved["has_gauss"], saved["cached"]))
 
 
-CHECKPOINT_NAME = re.compile(r"^transitions-\d{8}$")  # what _checkpoint names them
-LOCK_FILE = "train.lock"
-
-
-class RunFolder:
-    """The files of one run (see the module docstring)."""
-
-    def __init__(self, path: str | pathlib.Path) -> None:
-        self.path = pathlib.Path(path)
-        self.checkpoints = self.path / "checkpoints"
-        self.metrics = self.path / "metrics.csv"
-        self._lock = None
-
-    def holds_run(self) -> bool:
-        """Whether the folder holds a run of ours (its config.json names a recipe)."""
-        try:
-            self.read_config()
-        except (OSError, ValueError):
-            return False
-        return True
-
-    def holds_foreign_files(self) -> bool:
-        """Whether the folder holds anything but a run of ours, its lock and a crash's
-        staging files: such a folder is never trained into or removed."""
-        if not self.path.is_dir() or self.holds_run():
-            return False
-        return any(child.name != LOCK_FILE and not files.is_staging(child)
-                   for child in self.path.iterdir())
-
-    def lock(self) -> None:
-        """Takes the folder for this process: a second process training into the same
-        folder would interleave checkpoints. The lock goes with the process (a killed
-        run's lock is free again)."""
-        import fcntl
-
-        self.path.mkdir(parents=True, exist_ok=True)
-        handle = (self.path / LOCK_FILE).open("a")
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.close()
-            raise FileExistsError(f"{self.path} is in use by another reshil train "
-                                  "process") from None
-        self._lock = handle
-
-    def unlock(self) -> None:
-        if self._lock is not None:
-            (self.path / LOCK_FILE).unlink(missing_ok=True)
-            self._lock.close()
-            self._lock = None
-
-    def clean(self) -> list[pathlib.Path]:
-        """Removes what a crash left: staging files and folders of any process, and every
-        checkpoint folder but the latest (one half-deleted, or never pointed at)."""
-        removed = files.remove_staging(self.path) + files.remove_staging(self.checkpoints)
-        latest = self.latest_checkpoint()
-        if self.checkpoints.is_dir():
-            for child in self.checkpoints.iterdir():
-                if child.is_dir() and child != latest:
-                    files.remove(child)
-                    removed.append(child)
-        return removed
-
-    def write_config(self, recipe: str, config: TrainConfig, extra: dict) -> None:
-        self.path.mkdir(parents=True, exist_ok=True)
-        payload = {"recipe": recipe, "config": config.to_dict(), **extra,
-                   "libraries": reshil.library_versions()}
-        files.atomic_write_json(self.path / "config.json", payload)
-
-    def read_config(self) -> dict:
-        file = self.path / "config.json"
-        if not file.is_file():
-            raise FileNotFoundError(f"{self.path} is not a run folder: no config.json")
-        saved = files.read_json(file, what="a run's config")
-        if not isinstance(saved, dict) or not isinstance(saved.get("recipe"), str) or \
-                not isinstance(saved.get("config"), dict):
-            raise files.DataFileError(f"{file} is not a reshil run config (it needs 'recipe' "
-                                      "and 'config')")
-        return saved
-
-    def read_metrics(self) -> list[dict]:
-        if not self.metrics.is_file():
-            return []
-        try:
-            with self.metrics.open(newline="") as handle:
-                reader = csv.DictReader(handle)
-                # an older run may lack columns added since, never have others
-                if reader.fieldnames is None or "transitions" not in reader.fieldnames or \
-                        not set(reader.fieldnames) <= set(METRIC_COLUMNS):
-                    raise files.DataFileError(f"{self.metrics}: its header is not reshil's "
-                                              "metric columns (truncated or altered)")
-                raw = list(reader)
-        except (UnicodeDecodeError, csv.Error) as error:
-            raise files.DataFileError(f"{self.metrics} is not a readable CSV: {error}") from None
-        rows = []
-        for number, row in enumerate(raw, start=2):
-            parsed = {name: _number(value) for name, value in row.items()
-                      if name is not None and value is not None}
-            if None in row or len(parsed) != len(reader.fieldnames) or \
-                    not isinstance(parsed["transitions"], int) or \
-                    (rows and parsed["transitions"] <= rows[-1]["transitions"]):
-                raise files.DataFileError(f"{self.metrics}, line {number}: not a metrics row "
-                                          "(truncated or altered)")
-            rows.append(parsed)
-        return rows
-
-    def write_metrics(self, rows: list[dict]) -> None:
-        text = io.StringIO(newline="")
-        writer = csv.DictWriter(text, fieldnames=METRIC_COLUMNS, lineterminator="\n")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({name: "" if row.get(name) is None else row[name]
-                             for name in METRIC_COLUMNS})
-        files.atomic_write_text(self.metrics, text.getvalue())
-
-    def write_timing(self, counters: Counters, wall_s: float) -> None:
-        """timing.json: the run's ``wall_s`` seconds so far, split by phase."""
-        phases = {name: round(getattr(counters, f"{name}_s"), 1)
-                  for name in ("collect", "update", "evaluate", "checkpoint")}
-        other = wall_s - sum(phases.values())
-        files.atomic_write_json(self.path / "timing.json", {
-            "transitions": counters.transitions, "wall_s": round(wall_s, 1),
-            **{f"{name}_s": value for name, value in phases.items()},
-            "other_s": round(max(other, 0.0), 1)})
-
-    def latest_checkpoint(self) -> pathlib.Path | None:
-        pointer = self.checkpoints / "LATEST"
-        if not pointer.is_file():
-            return None
-        name = pointer.read_text(errors="replace").strip()
-        if not CHECKPOINT_NAME.match(name):  # never a path out of checkpoints/
-            raise files.DataFileError(f"{pointer} names {name[:80]!r}, not a checkpoint of "
-                                      "ours (transitions-NNNNNNNN)")
-        return self.checkpoints / name
-
-    def save_checkpoint(self, name: str, state: dict,
-                        buffers: PairedReplayBuffer) -> pathlib.Path:
-        """Writes everything to ``checkpoints/NAME`` with a manifest of every file, then
-        points ``LATEST`` at it: a crash while writing leaves the previous checkpoint the
-        latest, intact, and the next start removes the rest (``clean``)."""
-        target = self.checkpoints / name
-        staging = files.staging_path(target)
-        files.remove(staging)
-        staging.mkdir(parents=True)
-        buffers.dumps(staging / "buffers")
-        torch.save(state, staging / "state.pt")
-        files.write_manifest(staging)
-        previous = self.latest_checkpoint()
-        files.remove(target)
-        os.replace(staging, target)
-        files.atomic_write_text(self.checkpoints / "LATEST", name)
-        if previous is not None and previous != target:
-            files.remove(previous)
-        return target
-
-    def load_checkpoint(self) -> tuple[dict, pathlib.Path]:
-        folder = self.latest_checkpoint()
-        if folder is None or not folder.is_dir():
-            raise FileNotFoundError(f"{self.path} holds no complete checkpoint to resume from")
-        if (folder / files.MANIFEST).is_file():
-            files.verify_manifest(folder)
-        state = files.load_weights(folder / "state.pt", what="training checkpoint")
-        written = state.get("format") if isinstance(state, dict) else None
-        if isinstance(written, str) and written.startswith("reshil-train-") and \
-                written != STATE_FORMAT:
-            raise files.DataFileError(f"{folder / 'state.pt'} was written by another version "
-                                      f"of reshil (format {written}; this one reads "
-                                      f"{STATE_FORMAT}): resume it with that version, or "
-                                      "start the run again")
-        if written != STATE_FORMAT:
-            raise files.DataFileError(f"{folder / 'state.pt'} is not a reshil training "
-                                      "checkpoint")
-        for key in ("counters", "policy", "learner", "rng"):
-            if not isinstance(state.get(key), dict):
-                raise files.DataFileError(f"{folder / 'state.pt'}: {key!r} is missing")
-        return state, folder
-
-    def write_policy(self, policy: dict) -> None:
-        files.atomic_torch_save(policy, self.path / "policy.pt")
-
-    def plot(self, rows: list[dict], *, title: str) -> list[pathlib.Path]:
-        """Success rate and intervention ratio against simulated minutes."""
-        import matplotlib
-
-        matplotlib.use("Agg")
-        from matplotlib import pyplot
-
-        minutes = [row["simulated_minutes"] for row in rows]
-        paths = []
-        for column, label in (("success_rate", "success rate"),
-                              ("intervention_ratio_window", "intervention ratio")):
-            values = [np.nan if row.get(column) is None else row[column] for row in rows]
-            figure, axes = pyplot.subplots(figsize=(5, 3.2))
-            axes.plot(minutes, values, marker="o", label=title)
-            if column == "success_rate" and rows[0][column] is not None:
-                # the starting level, dashed as the paper's ACT lines
-                axes.axhline(rows[0][column], linestyle="--", color="grey",
-                             label="at the start of training")
-            axes.set_xlabel("training time (simulated minutes at 7 Hz)")
-            axes.set_ylabel(label)
-            axes.set_ylim(-0.02, 1.02)
-            axes.grid(alpha=0.3)
-            axes.legend(loc="best", fontsize=8)
-            figure.tight_layout()
-            path = self.path / f"{column.removesuffix('_window')}.png"
-            staging = files.staging_path(path)
-            figure.savefig(staging, dpi=120, format="png")
-            os.replace(staging, path)
-            pyplot.close(figure)
-            paths.append(path)
-        return paths
-
-
-def _number(value: str):
-    if value == "":
-        return None
-    try:
-        number = float(value)
-    except ValueError:
-        return value
-    return int(number) if number.is_integer() and "." not in value else number
 
 
 # ---------------------------------------------------------------------------- the loop
@@ -775,7 +285,7 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
         _checkpoint(setup, folder, counters, collection)
         counters.checkpoint_s += time.perf_counter() - clock
         folder.write_timing(counters, time.perf_counter() - started)
-        live["success"] = _percent(row["success_rate"])
+        live["success"] = percent(row["success_rate"])
 
     bar = tqdm(total=budget, initial=counters.transitions, unit="transition",
                desc=f"{recipe} {config.task} seed {config.seed}", disable=not progress)
@@ -998,82 +508,3 @@ def _as_tuple(value):
         else value
 
 
-# ---------------------------------------------------------------------------- reporting
-
-def drop_logged_after(log_dir: pathlib.Path, transitions: int) -> None:
-    """Keeps, in TorchRL's CSV logger files under ``log_dir``, one row per step up to
-    ``transitions``: a resumed run logs again what it logged after its checkpoint, and the
-    logger appends (other backends keep what they have)."""
-    for path in log_dir.rglob("scalars/*.csv"):
-        kept, seen = [], set()
-        for line in path.read_text(errors="replace").splitlines():
-            try:
-                step = int(float(line.split(",", 1)[0]))
-            except ValueError:
-                continue
-            if step <= transitions and step not in seen:
-                seen.add(step)
-                kept.append(line + "\n")
-        files.atomic_write_text(path, "".join(kept))
-
-
-LOGGER_PACKAGES = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb"}
-
-
-def check_logger(kind: str) -> None:
-    """Fails before any work when the logger's backend is not installed."""
-    import importlib.util
-
-    package = LOGGER_PACKAGES.get(kind)
-    if package is not None and importlib.util.find_spec(package) is None:
-        raise ValueError(f"logger={kind} needs the {package} package: pip install {package}")
-
-
-def make_logger(kind: str, run_dir: str | pathlib.Path, recipe: str):
-    """TorchRL's logger of ``kind`` (csv, tensorboard, wandb) writing under RUN_DIR/logs."""
-    from torchrl.record.loggers import get_logger
-
-    log_dir = pathlib.Path(run_dir) / "logs"
-    log_dir.mkdir(parents=True, exist_ok=True)
-    return get_logger(kind, logger_name=str(log_dir), experiment_name=recipe)
-
-
-def _percent(value: float | None) -> str:
-    return "-" if value is None else f"{value:.0%}"
-
-
-def results_table(setup: Setup, config: TrainConfig, rows: list[dict], *, recipe: str) -> str:
-    """The base policy against the trained run, as a markdown table: success and mean
-    cycle time on the fixed evaluation configurations (no operator, no noise), and the
-    intervention ratio in the first and in the last evaluation window of training."""
-    demos = setup.policy_file.get("base_demonstrations")
-    final = rows[-1]
-    if setup.learner is None:  # a frozen policy: nothing was trained
-        cycle = final["mean_cycle_time_s"]
-        return "\n".join([
-            f"| {config.task}, seed {config.seed} | success | cycle time (s) |", "|---|---|---|",
-            f"| {recipe} (frozen, ACT-{demos}) | {_percent(final['success_rate'])} | "
-            f"{'-' if cycle is None else f'{cycle:.2f}'} |"])
-    if demos is None:
-        base, base_label = rows[0], "at the start (no base policy)"
-    elif config.zero_init:
-        base, base_label = rows[0], f"ACT-{demos} base"  # zero init executes a_base exactly
-    else:
-        base, base_label = evaluate_actor(setup, residual=False), f"ACT-{demos} base"
-    window = f"{config.eval_every_minutes:g} min"
-    first_window = rows[1]["intervention_ratio_window"] if len(rows) > 1 else None
-
-    def cells(row: dict, ratio: float | None, when: str) -> str:
-        cycle = row["mean_cycle_time_s"]
-        shown_ratio = "-" if ratio is None else f"{ratio:.3f} ({when})"
-        return (f"{_percent(row['success_rate'])} | {'-' if cycle is None else f'{cycle:.2f}'} | "
-                f"{shown_ratio}")
-
-    minutes = final["simulated_minutes"]
-    return "\n".join([
-        f"| {config.task}, seed {config.seed} | success | cycle time (s) | intervention ratio |",
-        "|---|---|---|---|",
-        f"| {base_label} | {cells(base, first_window, 'first ' + window)} |",
-        f"| {recipe}, {minutes:g} min | "
-        f"{cells(final, final['intervention_ratio_window'], 'last ' + window)} |",
-    ])

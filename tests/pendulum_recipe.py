@@ -17,7 +17,8 @@ from reshil.loss import TD3BCResidualLoss
 from reshil.networks import make_critic, make_residual_actor
 from reshil.shaping import InterventionRewardTransform, ShapingConfig
 from reshil.storing import StoredLayout, on_extend
-from reshil.train import Setup, TD3Learner, seed_everything
+from reshil.learners import seed_everything, TD3Learner
+from reshil.train import Setup
 from reshil.transforms import InterventionTransform, ResidualActionTransform
 
 DEFAULTS = {"task": "Pendulum-v1", "operator": "none", "budget_transitions_override": 400,

@@ -9,7 +9,7 @@ import torch
 from tensordict.nn import TensorDictModule
 
 import reshil_envs
-from reshil import keys, recipes, tasks, train
+from reshil import evaluation, keys, recipes, tasks, train
 from reshil.config import TrainConfig
 
 TASK = "peg_in_hole_easy"
@@ -57,16 +57,16 @@ def test_batched_evaluation_matches_the_sequential_one(tiny):
     assert batched.eval_env.batch_size == torch.Size([2])  # waves of 2, 2 and 1 episodes
     assert [c.tcp_offset for c in batched.eval_configs] == \
         [c.tcp_offset for c in sequential.eval_configs]
-    one_by_one = list(train._episodes(sequential, train._evaluation_policy(sequential)))
-    side_by_side = list(train._batched_episodes(batched, train._evaluation_policy(batched)))
+    one_by_one = list(evaluation._episodes(sequential, evaluation._evaluation_policy(sequential)))
+    side_by_side = list(evaluation._batched_episodes(batched, evaluation._evaluation_policy(batched)))
     assert len(one_by_one) == len(side_by_side) == 5
     for (s1, n1, r1, c1), (s2, n2, r2, c2) in zip(one_by_one, side_by_side):
         assert (s1, n1, c1) == (s2, n2, c2)
         assert r1 == pytest.approx(r2, rel=1e-6)
     # The episodes are not all alike: the check above compares different lengths.
     assert len({steps for _, steps, _, _ in one_by_one}) > 1
-    summary = train.evaluate_actor(batched)
-    assert summary == pytest.approx(train.evaluate_actor(sequential), rel=1e-6)
+    summary = evaluation.evaluate_actor(batched)
+    assert summary == pytest.approx(evaluation.evaluate_actor(sequential), rel=1e-6)
 
 
 def test_configs_are_pinned_per_sub_env():

@@ -20,7 +20,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from reshil import buffers, cli, demos, files, tasks, train
+from reshil import buffers, cli, demos, files, run_folder, tasks
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("takeovers", ROOT / "benchmarks" / "takeovers.py")
@@ -94,7 +94,7 @@ def _plant_pickle(memmap_dir: pathlib.Path, marker: pathlib.Path, *, reseal: boo
 
 
 def _checkpoint_dir(run_dir: pathlib.Path) -> pathlib.Path:
-    return train.RunFolder(run_dir).latest_checkpoint()
+    return run_folder.RunFolder(run_dir).latest_checkpoint()
 
 
 # ------------------------------------------------------------------ code from data files
@@ -304,12 +304,12 @@ def test_a_folder_left_by_a_run_killed_before_its_config_is_trained_into(tiny, t
                                                                          capsys):
     run = tmp_path / "run"
     run.mkdir()
-    (run / train.LOCK_FILE).touch()  # taken, then killed before config.json
+    (run / run_folder.LOCK_FILE).touch()  # taken, then killed before config.json
     (run / ".config.json.tmp-12345").write_text("{")
     code, err = _run_cli(["train", "res_hil", *tiny, "budget_transitions_override=30",
                           "--out", run, "--quiet"], capsys)
     assert code == 0, err
-    assert not (run / ".config.json.tmp-12345").exists() and not (run / train.LOCK_FILE).exists()
+    assert not (run / ".config.json.tmp-12345").exists() and not (run / run_folder.LOCK_FILE).exists()
 
 
 def test_options_and_key_values_in_any_order(tiny, tmp_path, capsys):
@@ -532,4 +532,4 @@ def test_a_checkpoint_of_another_version_says_so(finished_run, tmp_path, capsys)
     files.write_manifest(_checkpoint_dir(run))
     code, err = _run_cli(["train", "--resume", run], capsys)
     _assert_refused(code, err, name="written by another version of reshil")
-    assert "reshil-train-1" in err and train.STATE_FORMAT in err
+    assert "reshil-train-1" in err and run_folder.STATE_FORMAT in err

@@ -11,7 +11,7 @@ import sys
 import pytest
 
 from reshil.config import TrainConfig
-from reshil.train import RunFolder
+from reshil.run_folder import RunFolder
 
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import reshil
-from reshil import base_policy, cli, demos, files, recipes, train
+from reshil import base_policy, cli, demos, files, recipes, run_folder, train
 from reshil.config import TrainConfig
 
 from conftest import TINY_ACT
@@ -41,7 +41,7 @@ def test_a_tiny_run_writes_the_run_folder(tiny, tmp_path, capsys):
     assert saved["recipe"] == "res_hil" and saved["config"]["budget_transitions_override"] == 60
     assert saved["libraries"] == reshil.library_versions()
     rows = _metrics(run_dir)
-    assert list(rows[0]) == train.METRIC_COLUMNS
+    assert list(rows[0]) == run_folder.METRIC_COLUMNS
     assert [int(r["transitions"]) for r in rows] == [0, 30, 60]
     assert [float(r["simulated_minutes"]) for r in rows] == [0.0, 30 / 420, 60 / 420]
     assert float(rows[0]["mean_abs_residual"]) == 0.0  # zero init: the base alone
@@ -100,7 +100,9 @@ def test_bad_keys_and_recipes_are_clear_cli_errors(capsys):
     assert "unknown config key 'lambda_cb'; did you mean lambda_bc" in err
     with pytest.raises(SystemExit):
         _train(capsys, "res_hill")
-    assert "recipes: res_hil, naive_res_hil" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "recipes: act, act_100, hil_serl, res_hil, naive_res_hil" in err
+    assert "or a module path" in err
 
 
 def test_help_lists_recipes_and_keys(capsys):
@@ -133,7 +135,7 @@ def test_resume_continues_a_stopped_run_exactly(stop_at, tiny, tmp_path, capsys,
     with pytest.raises(KeyboardInterrupt):
         _train(capsys, "res_hil", *tiny, "--out", str(run_dir))
     monkeypatch.setattr(train, "_checkpoint", original)
-    state, _ = train.RunFolder(run_dir).load_checkpoint()
+    state, _ = run_folder.RunFolder(run_dir).load_checkpoint()
     assert state["counters"]["transitions"] == stop_at
     if stop_at:
         assert len(state["episode"]["actions"]) > 0  # stopped mid-episode: it is replayed
@@ -142,8 +144,8 @@ def test_resume_continues_a_stopped_run_exactly(stop_at, tiny, tmp_path, capsys,
     assert code == 0, out.err
     assert _without_wall_clock(_metrics(run_dir)) == \
         _without_wall_clock(_metrics(tmp_path / "whole"))
-    state, folder = train.RunFolder(run_dir).load_checkpoint()
-    whole, whole_folder = train.RunFolder(tmp_path / "whole").load_checkpoint()
+    state, folder = run_folder.RunFolder(run_dir).load_checkpoint()
+    whole, whole_folder = run_folder.RunFolder(tmp_path / "whole").load_checkpoint()
     assert state["counters"]["transitions"] == 60
     assert state["learner"]["updates"] == whole["learner"]["updates"] == 50
     for name in ("online", "demo"):
@@ -202,7 +204,7 @@ def test_crash_leftovers_are_removed_on_the_next_start(tiny, tmp_path, capsys):
     stale[0].mkdir()
     stale[1].write_bytes(b"half")
     (stale[2] / "buffers").mkdir(parents=True)
-    train.RunFolder(run_dir).clean()
+    run_folder.RunFolder(run_dir).clean()
     assert not any(path.exists() for path in stale)
     assert (checkpoints / "transitions-00000030" / "state.pt").is_file()
 
@@ -213,7 +215,7 @@ def test_the_csv_logger_has_one_row_per_step_after_a_resume(tiny, tmp_path, caps
     assert code == 0, out.err
     log = next((run_dir / "logs").rglob("scalars/success_rate.csv"))
     log.write_text(log.read_text() + "60,0.5\n90,0.5\n")  # as a stop after logging leaves
-    train.drop_logged_after(run_dir / "logs", 60)
+    run_folder.drop_logged_after(run_dir / "logs", 60)
     steps = [line.split(",")[0] for line in log.read_text().splitlines()]
     assert steps == ["0", "30", "60"]
 
@@ -221,7 +223,7 @@ def test_the_csv_logger_has_one_row_per_step_after_a_resume(tiny, tmp_path, caps
 def test_a_crash_while_checkpointing_keeps_the_last_good_one(tiny, tmp_path, monkeypatch):
     config = TrainConfig.from_overrides(tiny)
     setup = recipes.resolve("res_hil")[0].build(config, progress=False)
-    folder = train.RunFolder(tmp_path)
+    folder = run_folder.RunFolder(tmp_path)
     train._checkpoint(setup, folder, train.Counters(transitions=10), None)
 
     def crash(*args, **kwargs):

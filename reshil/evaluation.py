@@ -1,0 +1,144 @@
+"""Evaluating a policy the way training does: the residual actor without exploration noise
+and without the operator, on a recipe's fixed evaluation configurations, one episode after
+another or a batch side by side; and a finished run's final policy in its own recipe's
+evaluation env (``evaluate_run``)."""
+
+from __future__ import annotations
+
+import pathlib
+from typing import TYPE_CHECKING, Callable
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+from reshil import files, keys
+from reshil.config import CONTROL_HZ, TrainConfig
+from reshil.run_folder import POLICY_FORMAT, RunFolder
+
+if TYPE_CHECKING:
+    from reshil.train import Setup
+
+
+def evaluate_actor(setup: Setup, *, residual: bool = True) -> dict:
+    """Success rate, mean cycle time (successes, s at 7 Hz) and mean |a_res| of the actor
+    without exploration noise and without the operator, on ``setup.eval_configs``.
+    ``residual=False`` evaluates the base policy alone (a zero residual).
+
+    A batched ``eval_env`` (``eval_batch`` > 1) runs the configurations in waves of its
+    batch size, one per sub-env, stepping only the sub-envs whose episode is still going
+    (TorchRL's partial steps); an unbatched one runs them one after another."""
+    episodes = _batched_episodes if setup.eval_env.batch_size else _episodes
+    act = _evaluation_policy(setup, residual=residual)
+    successes, cycle_steps, residual_sum, residual_count = 0, [], 0.0, 0
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for success, steps, abs_residual_sum, residual_entries in episodes(setup, act):
+            if success:
+                successes += 1
+                cycle_steps.append(steps)
+            residual_sum += abs_residual_sum
+            residual_count += residual_entries
+    known = setup.success_key is not None
+    return {"success_rate": successes / len(setup.eval_configs) if known else None,
+            "mean_cycle_time_s": (float(np.mean(cycle_steps)) / CONTROL_HZ
+                                  if cycle_steps else None),
+            "mean_abs_residual": residual_sum / max(residual_count, 1)}
+
+
+def _evaluation_policy(setup: Setup, *, residual: bool = True) -> Callable:
+    """The actor as the evaluation env's policy: its residual is the env's ``action``
+    (zeroed with ``residual=False``)."""
+
+    def act(td: TensorDictBase) -> TensorDictBase:
+        out = setup.actor(td.to(setup.device)).to("cpu")
+        if not residual:
+            out.set(keys.ACTION_RESIDUAL, torch.zeros_like(out.get(keys.ACTION_RESIDUAL)))
+        out.set(keys.ACTION, out.get(keys.ACTION_RESIDUAL))
+        return out
+
+    return act
+
+
+def _episodes(setup: Setup, act: Callable):
+    """(success, steps, sum of |a_res|, entries of a_res) of each evaluation episode, one
+    after another."""
+    for config in setup.eval_configs:
+        setup.set_configs([config])
+        rollout = setup.eval_env.rollout(max_steps=100_000, policy=act, auto_reset=True,
+                                         break_when_any_done=True)
+        residuals = rollout.get(keys.ACTION_RESIDUAL)
+        success = setup.success_key is not None and bool(rollout[-1][setup.success_key])
+        yield (success, rollout.shape[0],
+               float(residuals.abs().sum()), residuals.numel())
+
+
+def _batched_episodes(setup: Setup, act: Callable, max_steps: int = 100_000):
+    """(success, steps, sum of |a_res|, entries of a_res) of each evaluation episode, a
+    wave of episodes side by side: one per sub-env, a finished one no longer stepped (its
+    ``_step`` is False)."""
+    env = setup.eval_env
+    size = env.batch_size[0]
+    configs = setup.eval_configs
+    for start in range(0, len(configs), size):
+        wave = configs[start:start + size]
+        setup.set_configs(wave)
+        active = torch.arange(size) < len(wave)  # a short last wave leaves sub-envs idle
+        steps = torch.zeros(size, dtype=torch.long)
+        success = torch.zeros(size, dtype=torch.bool)
+        abs_residual = torch.zeros(size, dtype=torch.float64)
+        td = env.reset()
+        for _ in range(max_steps):
+            td = act(td)
+            td.set("_step", active.clone())
+            td = env.step(td)
+            abs_residual += torch.where(  # summed per step, as the rollout's sum does
+                active, td.get(keys.ACTION_RESIDUAL).abs().sum(-1).double(), 0.0)
+            steps += active.long()
+            done = td.get(("next", keys.DONE)).reshape(-1) & active
+            if setup.success_key is not None:
+                success |= td.get(setup.success_key).reshape(-1) & done
+            active &= ~done
+            if not active.any():
+                break
+            td = step_mdp(td)
+        else:
+            raise RuntimeError(f"evaluation episodes still running after {max_steps} steps")
+        width = td.get(keys.ACTION_RESIDUAL).shape[-1]
+        for row in range(len(wave)):
+            yield (bool(success[row]), int(steps[row]), float(abs_residual[row]),
+                   int(steps[row]) * width)
+
+
+def evaluate_run(run_dir: str | pathlib.Path, *, episodes: int | None = None,
+                 seed: int | None = None, progress: bool = False) -> dict:
+    """A run's final policy (``RUN_DIR/policy.pt``) evaluated as its training evaluated it:
+    its recipe rebuilt from ``config.json`` (``reshil.recipes``), the actor's weights
+    loaded, and ``evaluate_actor`` on the recipe's evaluation env, ``episodes`` fixed
+    configurations of ``seed`` (the run's ``eval_episodes`` and ``eval_seed`` when
+    omitted). Works for any recipe, reshil's tasks or not."""
+    from reshil import recipes
+
+    folder = RunFolder(run_dir)
+    saved = folder.read_config()
+    module, _ = recipes.resolve(saved["recipe"])
+    config = TrainConfig.from_dict(saved["config"])
+    changes = {"eval_episodes": episodes, "eval_seed": seed}
+    config = TrainConfig.from_dict({**config.to_dict(), **{name: value for name, value in
+                                                         changes.items() if value is not None}})
+    policy_path = folder.path / "policy.pt"
+    if not policy_path.is_file():
+        raise FileNotFoundError(f"{folder.path} holds no policy.pt (is it a training run?)")
+    policy = files.load_weights(policy_path, what="run policy")
+    if not isinstance(policy, dict) or policy.get("format") != POLICY_FORMAT or \
+            not isinstance(policy.get("actor"), dict):
+        raise files.DataFileError(f"{policy_path} is not a reshil run policy with an actor")
+    setup = module.build(config, progress=progress)
+    from reshil.base_policy import check_state_dict
+
+    check_state_dict(setup.actor, policy["actor"], policy_path)
+    setup.actor.load_state_dict(policy["actor"])
+    return {"recipe": saved["recipe"], "task": config.task, "episodes": config.eval_episodes,
+            "transitions": policy.get("transitions"), **evaluate_actor(setup)}
+
+
