@@ -316,12 +316,8 @@ def figures(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
             axes.grid(alpha=0.3)
             axes.legend(loc="best", fontsize=7)
             figure.tight_layout()
-            path = folder / f"{task}-{column.removesuffix('_window')}.png"
-            staging = files.staging_path(path)
-            figure.savefig(staging, dpi=120, format="png")
-            os.replace(staging, path)
-            pyplot.close(figure)
-            paths.append(path)
+            paths.append(files.atomic_save_png(
+                figure, folder / f"{task}-{column.removesuffix('_window')}.png"))
     return paths
 
 

@@ -122,6 +122,19 @@ def atomic_torch_save(payload: Any, path: str | pathlib.Path) -> pathlib.Path:
     return path
 
 
+def atomic_save_png(figure, path: str | pathlib.Path) -> pathlib.Path:
+    """A matplotlib figure as a PNG, through a staging file and a rename; the figure is
+    closed."""
+    from matplotlib import pyplot
+
+    path = pathlib.Path(path)
+    staging = staging_path(path)
+    figure.savefig(staging, dpi=120, format="png")
+    os.replace(staging, path)
+    pyplot.close(figure)
+    return path
+
+
 def read_json(path: pathlib.Path, *, what: str) -> Any:
     """The JSON in ``path``; a missing or malformed file is a one-line error."""
     if not path.is_file():

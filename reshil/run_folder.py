@@ -252,12 +252,8 @@ class RunFolder:
             axes.grid(alpha=0.3)
             axes.legend(loc="best", fontsize=8)
             figure.tight_layout()
-            path = self.path / f"{column.removesuffix('_window')}.png"
-            staging = files.staging_path(path)
-            figure.savefig(staging, dpi=120, format="png")
-            os.replace(staging, path)
-            pyplot.close(figure)
-            paths.append(path)
+            paths.append(files.atomic_save_png(
+                figure, self.path / f"{column.removesuffix('_window')}.png"))
         return paths
 
 

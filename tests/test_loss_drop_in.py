@@ -63,8 +63,10 @@ def _train(loss_class, *, prioritized: bool | str, updates: int = 300):
         env.action_spec, sigma_init=0.1, sigma_end=0.1, annealing_num_steps=1))
     collector = Collector(env, exploration, frames_per_batch=50, total_frames=updates * 2)
     storage = LazyTensorStorage(10_000)
+    # the prioritized sampler draws from numpy's global generator unless given its own
     buffer = (TensorDictPrioritizedReplayBuffer(alpha=0.7, beta=0.5, storage=storage,
-                                                priority_key="td_error", batch_size=32)
+                                                priority_key="td_error", batch_size=32,
+                                                generator=torch.Generator().manual_seed(2))
               if prioritized is True
               else ReplayBuffer(storage=storage, batch_size=32, prefetch=0))
     weights = torch.Generator().manual_seed(3)
