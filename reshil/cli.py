@@ -226,15 +226,27 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from reshil.config import TrainConfig
 
     if args.resume:
-        if args.recipe or args.overrides or args.out or args.overwrite:
+        # argparse reads the first key=value after --resume DIR as the recipe
+        overrides = [*([args.recipe] if args.recipe and "=" in args.recipe else []),
+                     *args.overrides]
+        if (args.recipe and "=" not in args.recipe) or args.out or args.overwrite:
             raise ValueError("--resume RUN_DIR continues a run with its saved recipe, config "
-                             "and folder; give no recipe, key=value, --out or --overwrite "
-                             "with it")
+                             "and folder; give no recipe, --out or --overwrite with it")
+        extendable = ("budget_minutes", "budget_transitions_override")
+        for item in overrides:
+            if item.split("=", 1)[0] not in extendable:
+                raise ValueError(f"--resume takes only a new budget ({', '.join(extendable)}), "
+                                 f"not {item.split('=', 1)[0]!r}: the rest is the run's")
         folder = run_folder.RunFolder(args.resume)
         saved = folder.read_config()
         recipe, run_dir = saved["recipe"], pathlib.Path(args.resume)
         module, _ = recipes.resolve(recipe)
-        config = TrainConfig.from_dict(saved["config"])
+        config = TrainConfig.from_overrides(overrides, base=saved["config"])
+        before = TrainConfig.from_dict(saved["config"]).budget_transitions()
+        if overrides and config.budget_transitions() == before:
+            raise ValueError(f"the budget stays at {before} transitions (with "
+                             "budget_transitions_override > 0, that key sets it; "
+                             "budget_minutes does not)")
         if args.print_config:
             return _print_config(recipe, config, run_dir)
     else:
@@ -530,7 +542,9 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
     train_parser.add_argument("--out", help="run folder (default: "
                                             "runs/train/RECIPE-TASK-seedSEED)")
     train_parser.add_argument("--resume", metavar="RUN_DIR",
-                              help="continue a stopped run from its last checkpoint")
+                              help="continue a stopped run from its last checkpoint; "
+                                   "budget_minutes=M or budget_transitions_override=N with "
+                                   "it extends the run's budget")
     train_parser.add_argument("--overwrite", action="store_true",
                               help="replace the run folder if it holds a run")
     train_parser.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -117,6 +117,14 @@ class RunFolder:
                    "libraries": reshil.library_versions()}
         files.atomic_write_json(self.path / "config.json", payload)
 
+    def update_config(self, config: TrainConfig) -> None:
+        """config.json with ``config`` in place of the saved one (a resumed run's new
+        budget); the rest as it was written."""
+        saved = self.read_config()
+        if TrainConfig.from_dict(saved["config"]) != config:
+            files.atomic_write_json(self.path / "config.json",
+                                    {**saved, "config": config.to_dict()})
+
     def read_config(self) -> dict:
         file = self.path / "config.json"
         if not file.is_file():

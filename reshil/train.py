@@ -245,6 +245,10 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
     counters, rows, replay = Counters(), [], None
     if resume and folder.latest_checkpoint() is not None:
         counters, rows, replay = _restore(setup, folder)
+        if budget < counters.transitions:
+            raise ValueError(f"{folder.path} has collected {counters.transitions} transitions "
+                             f"already, beyond a budget of {budget}")
+        folder.update_config(config)  # the budget may have been extended
     else:  # a new run, or one stopped before its first checkpoint: from the start
         folder.write_config(recipe, config, {"policy_file": setup.policy_file})
     if logger is not None:

@@ -309,3 +309,42 @@ def test_takeovers_are_counted_once_per_episode_across_batches():
     train.count_takeovers(counters, flag(0, 0, 1), flag(1, 0, 0))
     assert (counters.window_episodes, counters.window_taken_over) == (3, 2)
     assert counters.episode_taken_over  # episode 4 has had a human step
+
+
+def test_resume_extends_the_budget_as_if_it_had_been_the_budget(tiny, tmp_path, capsys):
+    """A finished 60-transition run resumed with a 90-transition budget ends as a run of 90
+    from the start: its last checkpoint was written before the end-of-run flush, so the
+    stream continues exactly."""
+    short, straight = tmp_path / "short", tmp_path / "straight"
+    code, out = _train(capsys, "res_hil", *tiny, "--out", str(short))
+    assert code == 0, out.err
+    code, out = _train(capsys, "--resume", str(short), "budget_transitions_override=90")
+    assert code == 0, out.err
+    code, out = _train(capsys, "res_hil", *tiny, "budget_transitions_override=90",
+                       "--out", str(straight))
+    assert code == 0, out.err
+
+    def rows(run):
+        return [{k: v for k, v in row.items() if k != "wall_s"} for row in _metrics(run)]
+
+    assert [int(row["transitions"]) for row in rows(short)] == [0, 30, 60, 90]
+    assert rows(short) == rows(straight)
+    saved = json.loads((short / "config.json").read_text())["config"]
+    assert saved["budget_transitions_override"] == 90  # config.json says what ran
+    state = [run_folder.RunFolder(run).load_checkpoint()[1] for run in (short, straight)]
+    for name in ("online", "demo"):
+        a, b = (files.load_memmap(folder / "buffers" / name / "rows", what=name)
+                for folder in state)
+        assert (a == b).all()
+
+
+def test_resume_takes_only_a_budget_and_not_a_smaller_one(tiny, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert _train(capsys, "res_hil", *tiny, "--out", str(run))[0] == 0
+    for argv, message in [
+            (["lambda_bc=0"], "takes only a new budget"),
+            (["budget_minutes=30"], "budget_transitions_override > 0, that key sets it"),
+            (["budget_transitions_override=30"], "has collected 60 transitions already")]:
+        with pytest.raises(SystemExit):
+            _train(capsys, "--resume", str(run), *argv)
+        assert message in capsys.readouterr().err
