@@ -22,7 +22,7 @@ import time
 import torch
 
 import reshil
-from reshil import base_policy, demos, files, tasks
+from reshil import base_policy, demos, files, task_tools, tasks
 from reshil_recipes.common import cache_cell
 
 PAPER = {  # the paper's Table II (final success, %)
@@ -56,7 +56,7 @@ def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: i
         base_policy.save_checkpoint(checkpoint_path,
                                     base_policy.pretrain(data, metadata, config))
     trained = time.perf_counter()
-    summary = tasks.evaluate(task, f"base:{checkpoint_path}", episodes=episodes, seed=0)
+    summary = task_tools.evaluate(task, f"base:{checkpoint_path}", episodes=episodes, seed=0)
     result = {**summary, "n_demos": n_demos, "train_seed": seed, "iterations": iterations,
               "libraries": reshil.library_versions(),
               "collect_s": collected - start, "pretrain_s": trained - collected,

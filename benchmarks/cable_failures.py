@@ -17,12 +17,12 @@ import numpy as np
 import torch
 
 import reshil_envs
-from reshil import tasks
+from reshil import task_tools, tasks
 
 
 def episodes(task: str, policy_name: str, n: int) -> list[dict]:
     env = tasks.load(task, seed=0)
-    policy = tasks.make_policy(policy_name, env, seed=0, task=task)
+    policy = task_tools.make_policy(policy_name, env, seed=0, task=task)
     out = []
     for config in reshil_envs.evaluation_configs(env, n, 0):
         env.task.set_next_initial_config(config)

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 import reshil_envs
-from reshil import tasks
+from reshil import task_tools, tasks
 from reshil_recipes.common import cache_cell
 
 BINS_DEG = ((0, 8), (8, 15), (15, 25))
@@ -32,7 +32,7 @@ BLOCK = 50  # the protocol's number of evaluation configurations (the paper's 50
 def replay(task: str, checkpoint: pathlib.Path, episodes: int) -> tuple[np.ndarray, np.ndarray]:
     """|peg tilt| (deg) and success (0/1) of each of the first ``episodes`` configurations."""
     env = tasks.load(task, seed=0)
-    policy = tasks.make_policy(f"base:{checkpoint}", env, seed=0, task=task)
+    policy = task_tools.make_policy(f"base:{checkpoint}", env, seed=0, task=task)
     tilts, successes = [], []
     for config in reshil_envs.evaluation_configs(env, episodes, 0):
         tilts.append(abs(np.degrees(config.peg_tilt_rad)))

@@ -30,7 +30,8 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     eval_env = evaluation_env(config, functools.partial(frozen_base, base))
     observation_dim = eval_env.observation_spec[keys.OBSERVATION].shape[-1]
     # A zero residual: the evaluation executes a_base exactly.
-    actor = make_residual_actor(observation_dim, 6, hidden=(1,), zero_init=True)
+    actor = make_residual_actor(observation_dim, eval_env.action_spec.shape[-1], hidden=(1,),
+                                zero_init=True)
     return Setup(
         env=eval_env, policy=actor, actor=actor, eval_env=eval_env,
         eval_configs=tasks.evaluation_configs(eval_env, config.eval_episodes, config.eval_seed),

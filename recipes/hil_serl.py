@@ -25,7 +25,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.objectives import ValueEstimators
 
-from reshil import base_policy, demos, keys
+from reshil import base_policy, demos, keys, tasks
 from reshil.base_policy import ZeroBasePolicy
 from reshil.buffers import PairedReplayBuffer
 from reshil.config import TrainConfig
@@ -37,7 +37,7 @@ from reshil.train import Setup
 
 from .common import demo_dataset, demo_transitions, envs, run_as_script, shaping
 
-ACTION_DIM = 6
+ACTION_DIM = tasks.ACTION_DIM  # the tasks' relative Cartesian motion
 
 DEFAULTS: dict = {
     "lambda_int": 0.0, "lambda_bc": 0.0, "lambda_res": 0.0,

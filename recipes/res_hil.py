@@ -39,11 +39,12 @@ PRESETS: dict[str, dict] = {
 }
 
 
-def exploration_policy(actor: TensorDictModule, config: TrainConfig) -> TensorDictSequential:
+def exploration_policy(actor: TensorDictModule, config: TrainConfig,
+                       action_dim: int) -> TensorDictSequential:
     """The actor, Gaussian noise on its residual, and the residual as the env's ``action``."""
     modules = [actor]
     if config.exploration_noise > 0:
-        spec = Bounded(-config.residual_scale, config.residual_scale, shape=(6,))
+        spec = Bounded(-config.residual_scale, config.residual_scale, shape=(action_dim,))
         modules.append(AdditiveGaussianModule(
             spec, sigma_init=config.exploration_noise, sigma_end=config.exploration_noise,
             annealing_num_steps=1, action_key=keys.ACTION_RESIDUAL))
@@ -64,10 +65,11 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     observation_dim = environments["eval_env"].observation_spec[keys.OBSERVATION].shape[-1]
     normalise = {"observation_loc": base["stats"]["observation_mean"],  # the demos' statistics
                  "observation_scale": base["stats"]["observation_std"]}
-    actor = make_residual_actor(observation_dim, 6, hidden=config.hidden_sizes,
+    action_dim = environments["eval_env"].action_spec.shape[-1]
+    actor = make_residual_actor(observation_dim, action_dim, hidden=config.hidden_sizes,
                                 scale=config.residual_scale, zero_init=config.zero_init,
                                 **normalise)
-    critic = make_critic(observation_dim, 6, hidden=config.hidden_sizes,
+    critic = make_critic(observation_dim, action_dim, hidden=config.hidden_sizes,
                          layer_norm=config.critic_layer_norm, **normalise)
     loss = TD3BCResidualLoss.res_hil(actor, critic, bounds=(-1.0, 1.0), gamma=config.gamma,
                                      lambda_res=config.lambda_res, lambda_bc=config.lambda_bc,
@@ -86,11 +88,11 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     buffers.extend_demos(demos)
 
     return Setup(
-        **environments, policy=exploration_policy(actor, config), actor=actor,
+        **environments, policy=exploration_policy(actor, config, action_dim), actor=actor,
         learner=TD3Learner(loss, config), buffers=buffers, device=device,
         policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
                      "base_demonstrations": int(base["demonstrations"]),
-                     "observation_dim": int(observation_dim), "action_dim": 6,
+                     "observation_dim": int(observation_dim), "action_dim": int(action_dim),
                      "hidden_sizes": list(config.hidden_sizes),
                      "residual_scale": config.residual_scale})
 

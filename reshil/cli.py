@@ -34,16 +34,17 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from reshil import tasks
+    from reshil import task_tools, tasks
 
     if args.task is None:
         return _eval_run(args)
     args.episodes = 50 if args.episodes is None else args.episodes
     args.seed = 0 if args.seed is None else args.seed
     tasks.check_task_name(args.task)
-    if args.policy not in tasks.POLICY_NAMES and not args.policy.startswith(("base:", "run:")):
+    if args.policy not in task_tools.POLICY_NAMES and \
+            not args.policy.startswith(("base:", "run:")):
         raise ValueError(f"unknown policy {args.policy!r}; valid policies: "
-                         f"{', '.join(tasks.POLICY_NAMES)}, base:CKPT, run:RUN_DIR")
+                         f"{', '.join(task_tools.POLICY_NAMES)}, base:CKPT, run:RUN_DIR")
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
 
@@ -51,8 +52,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         return tqdm(configs, desc=f"eval {args.task} {args.policy}", unit="episode",
                     disable=args.quiet, file=sys.stderr)
 
-    summary = tasks.evaluate(args.task, args.policy, episodes=args.episodes, seed=args.seed,
-                             operator=args.operator, progress=progress)
+    summary = task_tools.evaluate(args.task, args.policy, episodes=args.episodes,
+                                  seed=args.seed, operator=args.operator, progress=progress)
     if args.json:
         print(json.dumps(summary))
         return 0
@@ -103,10 +104,10 @@ def _eval_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-    from reshil import tasks
+    from reshil import task_tools, tasks
 
     tasks.check_task_name(args.task)
-    result = tasks.render_scene(args.task, seed=args.seed, out=args.out, size=args.size)
+    result = task_tools.render_scene(args.task, seed=args.seed, out=args.out, size=args.size)
     outcome = "success" if result["success"] else f"failure ({result['failure']})"
     print(f"{args.task}, seed {args.seed}: expert episode of {result['steps']} steps, {outcome}")
     for path in result["images"]:

@@ -35,7 +35,7 @@ SCHEMA = 1
 
 
 def build_dataset(arrays: dict) -> TensorDict:
-    """The transition TensorDict from ``reshil.tasks.collect_demonstrations`` arrays."""
+    """The transition TensorDict from ``reshil.task_tools.collect_demonstrations`` arrays."""
     n = len(arrays["action"])
     terminated = torch.as_tensor(arrays["terminated"], dtype=torch.bool).reshape(n, 1)
     return TensorDict({
@@ -155,11 +155,11 @@ def collect(task: str, *, episodes: int, seed: int, out: str | pathlib.Path,
             overwrite: bool = False, progress: Callable[[int, int], None] | None = None
             ) -> tuple[pathlib.Path, dict]:
     """Records ``episodes`` demonstrations of ``task`` and writes them to ``out``."""
-    from reshil import tasks
+    from reshil import task_tools, tasks
 
     tasks.check_task_name(task)
     out = check_output(out, overwrite=overwrite)  # fail before spending the time
-    run = tasks.collect_demonstrations(task, episodes=episodes, seed=seed, progress=progress)
+    run = task_tools.collect_demonstrations(task, episodes=episodes, seed=seed, progress=progress)
     data = build_dataset(run["arrays"])
     metadata = {
         "schema": SCHEMA, "task": task, "seed": seed, "episodes": episodes,

@@ -53,6 +53,11 @@ def import_violations(root: pathlib.Path) -> list[str]:
         if any(module.split(".")[0] == "reshil_recipes" for module in imported):
             found.append(f"{name} imports reshil_recipes (the library never imports its "
                          "recipes: they are found through reshil.recipes)")
+        if path.stem == "tasks" and any(module.startswith(("reshil.base_policy",
+                                                           "reshil.networks",
+                                                           "reshil.task_tools"))
+                                        for module in imported):
+            found.append(f"{name} (the adapter) imports a policy or the task tools")
         if path.stem in METHOD_PARTS and \
                 any(module in ("reshil.tasks", "reshil_envs") or module.startswith(
                     ("reshil.tasks.", "reshil_envs.")) for module in imported):
@@ -69,6 +74,7 @@ def test_imports_run_one_way():
     ("reshil/train.py", "    from reshil_recipes import common\n"),
     ("reshil/loss.py", "from reshil import tasks\n"),
     ("reshil/buffers.py", "import reshil_envs\n"),
+    ("reshil/tasks.py", "from reshil import networks\n"),
 ])
 def test_the_import_check_fails_on_an_import_the_wrong_way(tmp_path, planted):
     file, line = planted
@@ -92,9 +98,9 @@ def test_envs_imports_only_the_simulator_stack():
         assert _imports(path) <= allowed, f"{path.name} imports {_imports(path) - allowed}"
 
 
-def test_only_the_adapter_imports_the_tasks():
+def test_only_the_adapter_and_its_tools_import_the_tasks():
     for path in sorted((ROOT / "reshil").rglob("*.py")):
-        if path.name == "tasks.py":
+        if path.name in ("tasks.py", "task_tools.py"):
             continue
         assert "reshil_envs" not in _imports(path), f"{path} imports reshil_envs"
 

@@ -133,7 +133,7 @@ def test_an_episode_records_each_takeover_once_with_its_reason():
 
 
 def test_the_summary_counts_takeovers_by_reason():
-    from reshil.tasks import summarise
+    from reshil.task_tools import summarise
     from reshil_envs.base import FailureReason
 
     def episode(takeovers):

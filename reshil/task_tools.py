@@ -1,0 +1,280 @@
+"""Tools on reshil's simulated tasks, outside the TorchRL adapter (``reshil.tasks``): numpy
+policies on the raw tasks (the scripted expert, random, a frozen ACT base, a trained run),
+``evaluate`` (``reshil eval --task``, with the simulated operator if asked), rendering, and
+demonstration collection."""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+from typing import Callable, Literal
+
+import reshil_envs  # first: it sets MUJOCO_GL=egl, which must precede importing dm_control
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+from reshil.tasks import (flatten_observation, load, observation_keys)  # noqa: E402
+
+
+PolicyName = Literal["expert", "random", "zero"]
+POLICY_NAMES: tuple[str, ...] = ("expert", "random", "zero")
+
+
+class BasePolicyRunner:
+    """A frozen base policy (``base:CKPT``) as a numpy policy on the raw composer env."""
+
+    def __init__(self, path: str, env: reshil_envs.Environment, *, task: str) -> None:
+        from reshil import base_policy
+
+        self._keys = observation_keys(env)
+        checkpoint = base_policy.load_checkpoint(
+            path, task=task, observation_dim=sum(
+                int(np.prod(s.shape)) for s in env.observation_spec().values()))
+        if checkpoint["observation_keys"] != self._keys:
+            raise ValueError(f"{path} was trained on observations {checkpoint['observation_keys']}, "
+                             f"the env gives {self._keys}")
+        self.policy = base_policy.FrozenACTPolicy(checkpoint, num_envs=1)
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def __call__(self, observation: dict) -> np.ndarray:
+        flat = torch.as_tensor(flatten_observation(observation, self._keys), dtype=torch.float32)
+        td = self.policy(TensorDict({"observation": flat, "env_index": torch.tensor(0)}))
+        return td["action_base"].double().numpy()
+
+
+class ResidualRunner:
+    """A trained run's final policy (``run:RUN_DIR``): its frozen base plus the residual
+    actor of ``RUN_DIR/policy.pt``, executing ``clip(a_base + a_res, -1, 1)``."""
+
+    def __init__(self, run_dir: str, env: reshil_envs.Environment, *, task: str) -> None:
+        import pathlib
+
+        from reshil.networks import make_residual_actor
+
+        from reshil import files
+        from reshil.base_policy import check_state_dict
+
+        path = pathlib.Path(run_dir) / "policy.pt"
+        if not path.is_file():
+            raise FileNotFoundError(f"{run_dir} holds no policy.pt (is it a training run?)")
+        saved = files.load_weights(path, what="run policy")
+        if not isinstance(saved, dict) or saved.get("format") != "reshil-residual-1":
+            raise ValueError(f"{path} is not a reshil residual policy")
+        for name, kind in (("task", str), ("observation_dim", int), ("action_dim", int),
+                           ("hidden_sizes", list), ("actor", dict)):
+            if not isinstance(saved.get(name), kind):
+                raise ValueError(f"{path}: {name!r} is missing or not a {kind.__name__}")
+        if saved["task"] != task:
+            raise ValueError(f"{run_dir} was trained on {saved['task']!r}, not {task!r}")
+        if saved.get("actor_kind") == "gaussian" or saved.get("base_checkpoint") is None:
+            # full-policy SAC (hil_serl): no base
+            from reshil.networks import make_gaussian_actor
+
+            self.base = None
+            self.action_dim = saved["action_dim"]
+            self.actor = make_gaussian_actor(saved["observation_dim"], saved["action_dim"],
+                                             hidden=saved["hidden_sizes"])
+        else:
+            if not isinstance(saved["base_checkpoint"], str) or \
+                    not isinstance(saved.get("residual_scale"), (int, float)):
+                raise ValueError(f"{path}: 'base_checkpoint' and 'residual_scale' must be a "
+                                 "path and a number")
+            self.base = BasePolicyRunner(saved["base_checkpoint"], env, task=task)
+            self.actor = make_residual_actor(saved["observation_dim"], saved["action_dim"],
+                                             hidden=saved["hidden_sizes"],
+                                             scale=saved["residual_scale"])
+        check_state_dict(self.actor, saved["actor"], path)
+        self.actor.load_state_dict(saved["actor"])
+        self.actor.eval()
+        self._keys = observation_keys(env)
+
+    def reset(self) -> None:
+        if self.base is not None:
+            self.base.reset()
+
+    @torch.no_grad()
+    def __call__(self, observation: dict) -> np.ndarray:
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        base = self.base(observation) if self.base is not None else np.zeros(self.action_dim)
+        flat = torch.as_tensor(flatten_observation(observation, self._keys), dtype=torch.float32)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):  # as the loop evaluates
+            td = self.actor(TensorDict(observation=flat,
+                                       action_base=torch.as_tensor(base, dtype=torch.float32)))
+        residual = td["action_residual"].double().numpy()
+        return np.clip(base + residual, -1.0, 1.0)
+
+
+def make_policy(name: str, env: reshil_envs.Environment, *, seed: int, task: str | None = None
+                ) -> Callable[[dict], np.ndarray]:
+    """A numpy policy by name: ``expert`` (scripted, privileged), ``random`` (uniform in the
+    action box), ``zero`` (stand still), ``base:CKPT`` (a pretrained ACT base policy),
+    ``run:RUN_DIR`` (a training run's final base + residual policy)."""
+    if name.startswith("run:"):
+        return ResidualRunner(name.removeprefix("run:"), env, task=task)
+    if name.startswith("base:"):
+        return BasePolicyRunner(name.removeprefix("base:"), env, task=task)
+    if name == "expert":
+        return reshil_envs.make_expert(env)
+    if name == "random":
+        random_state = np.random.RandomState(seed)
+        return lambda observation: random_state.uniform(-1.0, 1.0, 6)
+    if name == "zero":
+        return lambda observation: np.zeros(6)
+    raise ValueError(f"unknown policy {name!r}; valid policies: {', '.join(POLICY_NAMES)}, "
+                     "base:CKPT, run:RUN_DIR")
+
+
+def evaluate(
+    task: str,
+    policy: str,
+    *,
+    episodes: int,
+    seed: int,
+    operator: Literal["sim"] | None = None,
+    progress: Callable | None = None,
+) -> dict:
+    """Runs ``policy`` on ``episodes`` fixed initial configurations of ``task`` (derived
+    from ``seed``, the same for every policy) and summarises the results.
+
+    Returns a dict with ``episodes``, ``success_rate``, ``mean_cycle_time_s`` (over
+    successful episodes; None if there is none), ``intervention_ratio`` (human steps over
+    all steps), ``mean_return``, the count of each failure reason, ``episodes_taken_over``
+    (episodes with at least one takeover) and ``takeovers`` (the count of takeovers by the
+    reason the operator gave); without an operator the last two are 0 and empty.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if operator not in (None, "sim"):
+        raise ValueError(f"operator must be 'sim' or None, got {operator!r}")
+    env = load(task, seed=seed)
+    act = make_policy(policy, env, seed=seed, task=task)
+    human = reshil_envs.SimulatedOperator(env, seed=seed) if operator == "sim" else None
+    configs = reshil_envs.evaluation_configs(env, episodes, seed)
+    iterator = progress(configs) if progress is not None else configs
+    results = [reshil_envs.run_episode(env, act, operator=human, config=c) for c in iterator]
+    env.close()
+    return summarise(results, task=task, policy=policy, operator=operator, seed=seed)
+
+
+def render_scene(task: str, *, seed: int, out, size: int = 256) -> dict:
+    """Writes one PNG per camera (``overview`` and those of ``obs="pixels"``) at reset and
+    at the end of an expert episode from the first evaluation configuration of ``seed``,
+    drawn at MuJoCo's default tessellation; returns the episode's outcome and the paths."""
+    import pathlib
+
+    from matplotlib import image
+    from reshil_envs.arena import PICTURE_QUALITY
+
+    if not 16 <= size <= 480:
+        raise ValueError(f"size must be in [16, 480] (the offscreen buffer), got {size}")
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = load(task, seed=seed)
+    quality = env.physics.model.vis.quality  # before the first image builds the GL context
+    for name, value in PICTURE_QUALITY.items():
+        setattr(quality, name, value)
+    cameras = {"overview": "overview", **{
+        name: int(env.physics.bind(camera).element_id)
+        for name, camera in env.task.cameras.items()}}
+    paths = []
+
+    def snapshot(moment: str) -> None:
+        for name, camera in cameras.items():
+            path = out / f"{name}_{moment}.png"
+            image.imsave(path, env.physics.render(size, size, camera_id=camera))
+            paths.append(str(path))
+
+    env.task.set_next_initial_config(reshil_envs.evaluation_configs(env, 1, seed)[0])
+    timestep = env.reset()
+    expert = reshil_envs.make_expert(env)
+    snapshot("reset")
+    while not timestep.last():
+        timestep = env.step(expert())
+    snapshot("end")
+    result = {"task": task, "seed": seed, "success": bool(env.task.success),
+              "steps": int(env.task.steps), "failure": env.task.failure.name.lower(),
+              "images": paths}
+    env.close()
+    return result
+
+
+def collect_demonstrations(task: str, *, episodes: int, seed: int,
+                           settings: reshil_envs.DemonstratorSettings | None = None,
+                           max_attempts: int | None = None,
+                           progress: Callable[[int, int], None] | None = None) -> dict:
+    """Records ``episodes`` successful episodes of the human-like demonstrator.
+
+    Initial configurations come from ``reshil_envs.demonstration_configs(seed)``, apart from
+    the evaluation configurations. Failed attempts are discarded (and counted).
+    Returns numpy arrays (``observation``, ``action``, ``reward``, ``next_observation``,
+    ``terminated``, ``episode``, ``step``) and the run's facts for the metadata.
+    ``progress(successes, attempts)`` is called after every attempt.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    settings = settings or reshil_envs.DemonstratorSettings()
+    max_attempts = max_attempts or 5 * episodes
+    env = load(task, seed=seed)
+    keys = observation_keys(env)
+    demonstrator = reshil_envs.Demonstrator(env, settings, seed=seed)
+    configs = reshil_envs.demonstration_configs(env, seed)
+    columns = collections.defaultdict(list)
+    attempts = successes = 0
+    while successes < episodes:
+        if attempts >= max_attempts:
+            raise RuntimeError(f"only {successes} of {episodes} demonstrations succeeded in "
+                               f"{attempts} attempts on {task}")
+        env.task.set_next_initial_config(next(configs))
+        timestep = env.reset()
+        demonstrator.reset()
+        episode = collections.defaultdict(list)
+        while not timestep.last():
+            action = demonstrator()
+            episode["observation"].append(flatten_observation(timestep.observation, keys))
+            episode["action"].append(action)
+            timestep = env.step(action)
+            episode["reward"].append(timestep.reward)
+            episode["next_observation"].append(flatten_observation(timestep.observation, keys))
+        attempts += 1
+        if env.task.success:
+            steps = len(episode["action"])
+            for name, values in episode.items():
+                columns[name].extend(values)
+            columns["terminated"].extend([False] * (steps - 1) + [True])
+            columns["episode"].extend([successes] * steps)
+            columns["step"].extend(range(steps))
+            successes += 1
+        if progress is not None:
+            progress(successes, attempts)
+    env.close()
+    arrays = {name: np.asarray(values) for name, values in columns.items()}
+    return {"arrays": arrays, "observation_keys": keys, "attempts": attempts,
+            "settings": dataclasses.asdict(settings)}
+
+
+def summarise(results: list, **context) -> dict:
+    successes = [r for r in results if r.success]
+    steps = sum(r.steps for r in results)
+    failures = collections.Counter(r.failure.name.lower() for r in results if not r.success)
+    takeovers = collections.Counter(reason for r in results for reason in r.takeovers)
+    return {
+        **context,
+        "episodes": len(results),
+        "success_rate": len(successes) / len(results),
+        "mean_cycle_time_s": (float(np.mean([r.cycle_time_s for r in successes]))
+                              if successes else None),
+        "intervention_ratio": sum(r.human_steps for r in results) / steps,
+        "mean_return": float(np.mean([r.episode_return for r in results])),
+        "failures": dict(sorted(failures.items())),
+        "episodes_taken_over": sum(bool(r.takeovers) for r in results),
+        "takeovers": dict(sorted(takeovers.items())),
+    }
+
+
+__all__ = ["BasePolicyRunner", "POLICY_NAMES", "ResidualRunner", "collect_demonstrations",
+           "evaluate", "make_policy", "render_scene", "summarise"]
