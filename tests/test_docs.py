@@ -116,3 +116,69 @@ def test_every_file_the_docs_name_exists():
             if not (base / name).exists():
                 missing.append(f"{document.relative_to(ROOT)}: {name}")
     assert not missing, "\n".join(missing)
+
+
+def _commands() -> list[tuple[str, str]]:
+    """(file, command) of every line of the docs' bash blocks (continuations joined,
+    comments and optional ``[...]`` parts dropped)."""
+    found = []
+    for where, _, code in _blocks("bash"):
+        for line in code.replace("\\\n", " ").splitlines():
+            line = re.sub(r"\s+#.*$", "", line)
+            line = re.sub(r"\[[^\]]*\]", "", line).strip()
+            if line:
+                found.append((where, line))
+    return found
+
+
+# Commands that name what only the reader has: their own module, a finished run's folder.
+_READERS_OWN = ("my_pkg.", "--resume")
+
+
+def test_every_reshil_command_in_the_docs_is_valid(capsys):
+    """``reshil train`` lines resolve their recipe and config (``--print-config``, nothing
+    built); every other ``reshil`` line parses."""
+    from reshil import cli
+
+    checked = 0
+    for where, line in _commands():
+        if not line.startswith("reshil "):
+            continue
+        argv = line.split()[1:]
+        if argv[0] == "train" and not any(mark in line for mark in _READERS_OWN) \
+                and "--help" not in argv:
+            code = cli.main([*argv, "--print-config"])
+            assert code == 0, f"{where}: {line}\n{capsys.readouterr().err}"
+        else:
+            try:
+                args, extras = cli.build_parser().parse_known_args(argv)
+            except SystemExit as stop:
+                assert stop.code == 0, f"{where}: {line}\n{capsys.readouterr().err}"
+                continue
+            assert all("=" in item for item in extras), f"{where}: {line}: {extras}"
+        checked += 1
+    capsys.readouterr()
+    assert checked >= 20
+
+
+def test_every_script_command_in_the_docs_is_valid(tmp_path):
+    """``python benchmarks/X.py ...`` and ``python -m ...`` lines: the script exists, its
+    parser takes the values it reads before ``--help``, and every option is in its help."""
+    checked = 0
+    for where, line in _commands():
+        if not line.startswith("python ") or line.startswith("python3 -m venv"):
+            continue
+        argv = line.split()[1:]
+        if argv[0] == "-m" and argv[1].startswith("reshil_recipes."):
+            argv = [*argv, "--print-config"]
+        else:
+            assert (ROOT / argv[0]).is_file(), f"{where}: {line}: no {argv[0]}"
+            argv = [str(ROOT / argv[0]), *argv[1:], "--help"]
+        done = _run([sys.executable, *argv], tmp_path, timeout=120)
+        assert done.returncode == 0, f"{where}: {line}\n{done.stderr[-1500:]}"
+        if argv[-1] == "--help":  # argparse stops at --help: the options must be in it
+            for option in {item.split("=")[0] for item in argv[1:-1] if item.startswith("--")}:
+                assert re.search(rf"{re.escape(option)}\b", done.stdout), \
+                    f"{where}: {line}: {option} is not an option of {argv[0]}"
+        checked += 1
+    assert checked >= 15
