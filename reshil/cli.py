@@ -77,13 +77,19 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _eval_run(args: argparse.Namespace) -> int:
-    """``reshil eval --policy run:DIR`` with no ``--task``: the run's own recipe and
-    evaluation env (any recipe, reshil's tasks or not), no operator."""
+def _ignore_torchrl_deprecations() -> None:
+    """TorchRL 0.15 warns on import that its weight updaters are deprecated; nothing to act
+    on."""
     import warnings
 
     warnings.filterwarnings("ignore", category=DeprecationWarning,
                             message=".*WeightUpdaterBase is deprecated.*")
+
+
+def _eval_run(args: argparse.Namespace) -> int:
+    """``reshil eval --policy run:DIR`` with no ``--task``: the run's own recipe and
+    evaluation env (any recipe, reshil's tasks or not), no operator."""
+    _ignore_torchrl_deprecations()
     from reshil import evaluation
 
     if not args.policy.startswith("run:"):
@@ -216,11 +222,8 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     import pathlib
-    import warnings
 
-    # TorchRL 0.15 warns on import that its weight updaters are deprecated; nothing to act on
-    warnings.filterwarnings("ignore", category=DeprecationWarning,
-                            message=".*WeightUpdaterBase is deprecated.*")
+    _ignore_torchrl_deprecations()
     import torch
 
     from reshil import files, recipes, report, run_folder, train

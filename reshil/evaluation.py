@@ -5,6 +5,7 @@ evaluation env (``evaluate_run``)."""
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 from typing import TYPE_CHECKING, Callable
 
@@ -124,8 +125,8 @@ def evaluate_run(run_dir: str | pathlib.Path, *, episodes: int | None = None,
     module, _ = recipes.resolve(saved["recipe"])
     config = TrainConfig.from_dict(saved["config"])
     changes = {"eval_episodes": episodes, "eval_seed": seed}
-    config = TrainConfig.from_dict({**config.to_dict(), **{name: value for name, value in
-                                                         changes.items() if value is not None}})
+    config = dataclasses.replace(config, **{name: value for name, value in changes.items()
+                                            if value is not None})
     policy_path = folder.path / "policy.pt"
     if not policy_path.is_file():
         raise FileNotFoundError(f"{folder.path} holds no policy.pt (is it a training run?)")

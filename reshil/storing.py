@@ -183,7 +183,7 @@ def flush(transform: Transform) -> TensorDictBase | None:
     for stage in extend_order(transform):
         parts = []
         if pending is not None:
-            released = stage._inv_call(pending.clone(False))
+            released = stage.inv(pending)
             if released is not None:
                 parts.append(released)
         if isinstance(stage, StreamTransform):
