@@ -1,12 +1,12 @@
 """Does the async learner learn as the sync one does, at the same number of updates?
 
-Runs ``reshil train res_hil learner_mode=async realtime=on seed=S`` (the actor at 7 Hz of
-wall-clock time, the learner in parallel, the simulated operator in the loop; 20 simulated
-minutes are 20 wall-clock minutes) for each seed that has no finished run yet, then
-compares each evaluation point with the sync run of the same seed at the same transitions
-(``benchmarks/paper_tables.py``'s ``res_hil`` runs, or ``--sync``). Both do ``utd_ratio``
-updates per stored transition, so matching transitions match updates; the table shows
-both counts.
+Runs ``reshil train res_hil collection.learner_mode=async collection.realtime=on seed=S``
+(the actor at 7 Hz of wall-clock time, the learner in parallel, the simulated operator in
+the loop; 20 simulated minutes are 20 wall-clock minutes) for each seed that has no finished
+run yet, then compares each evaluation point with the sync run of the same seed at the same
+transitions (``benchmarks/paper_tables.py``'s ``res_hil`` runs, or ``--sync``). Both do
+``learner.utd_ratio`` updates per stored transition, so matching transitions match updates;
+the table shows both counts.
 
     python benchmarks/async_learning.py                    # seeds 0 1 2, 2 at a time
     python benchmarks/async_learning.py --compare-only     # from the finished runs
@@ -35,7 +35,8 @@ def finished(folder: pathlib.Path, budget: int) -> bool:
 def run(seed: int, out: pathlib.Path) -> None:
     folder = out / f"seed-{seed}"
     command = [sys.executable, "-m", "reshil.cli", "train", "res_hil", f"seed={seed}",
-               "learner_mode=async", "realtime=on", "--out", str(folder), "--overwrite",
+               "collection.learner_mode=async", "collection.realtime=on", "--out", str(folder),
+               "--overwrite",
                "--quiet"]
     log = out / "logs" / f"seed-{seed}.log"
     log.parent.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,7 @@
 """Wall time of one evaluation (the 50 fixed configurations, no operator, no noise) of a
 training run's starting policy, the cached ACT-20 base alone, with the episodes run one
-after another (``eval_batch=1``) and side by side (``eval_batch=B``), measured in one run.
+after another (``evaluation.batch=1``) and side by side (``evaluation.batch=B``), measured
+in one run.
 
     python benchmarks/eval_speed.py                                  # peg easy, seed 0
     python benchmarks/eval_speed.py --task peg_in_hole_hard --batches 1 10 25 --repeats 3
@@ -29,7 +30,8 @@ from reshil.config import TrainConfig
 def setup_for(task: str, seed: int, batch: int, episodes: int) -> train.Setup:
     module, defaults = recipes.resolve("res_hil")
     config = TrainConfig.from_overrides(
-        [f"task={task}", f"seed={seed}", f"eval_batch={batch}", f"eval_episodes={episodes}"],
+        [f"task={task}", f"seed={seed}", f"evaluation.batch={batch}",
+         f"evaluation.episodes={episodes}"],
         defaults)
     return module.build(config, progress=False)
 

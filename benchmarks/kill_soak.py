@@ -46,10 +46,11 @@ def make_base(out: pathlib.Path) -> pathlib.Path:
 
 
 def overrides(act: pathlib.Path, cache: pathlib.Path, budget: int) -> list[str]:
-    return [f"base_checkpoint={act}", "n_demos=2", f"base_cache={cache}",
-            f"budget_transitions_override={budget}", f"eval_every_minutes={60 / 420}",
-            "eval_episodes=2", "learning_starts=16", "hidden_sizes=32,32", "batch_size=16",
-            "utd_ratio=1"]
+    return [f"base.checkpoint={act}", "base.n_demos=2", f"base.cache={cache}",
+            f"budget_transitions_override={budget}", f"evaluation.every_minutes={60 / 420}",
+            "evaluation.episodes=2", "learner.learning_starts=16", "networks.hidden_sizes=32,32",
+            "replay.batch_size=16",
+            "learner.utd_ratio=1"]
 
 
 def metrics(run: pathlib.Path) -> list[dict]:

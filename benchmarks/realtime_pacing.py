@@ -1,12 +1,13 @@
 """Step timing of the 7 Hz control loop while the async learner trains on the same cores.
 
-Runs ``reshil train res_hil learner_mode=async realtime=on`` (the simulated operator in
-the loop, the ACT-20 base) for ``--steps`` control steps, once per ``--utd`` value, and
-prints the actor's step periods: median (and its deviation from 1/7 s), p99, max, late
-steps (started more than 10 ms after their deadline), and whether every transition the
-actor stepped reached the learner. At 116 updates/s (docs/results.md, "Speed"), utd 4 keeps the
-learner busy a quarter of the time at 7 Hz, and utd 16 keeps it busy all the time. The
-learner also runs its 50-episode evaluations (every 2 simulated minutes) meanwhile.
+Runs ``reshil train res_hil collection.learner_mode=async collection.realtime=on`` (the
+simulated operator in the loop, the ACT-20 base) for ``--steps`` control steps, once per
+``--utd`` value, and prints the actor's step periods: median (and its deviation from 1/7 s),
+p99, max, late steps (started more than 10 ms after their deadline), and whether every
+transition the actor stepped reached the learner. At 116 updates/s (docs/results.md,
+"Speed"), utd 4 keeps the learner busy a quarter of the time at 7 Hz, and utd 16 keeps it
+busy all the time. The learner also runs its 50-episode evaluations (every 2 simulated
+minutes) meanwhile.
 
     python benchmarks/realtime_pacing.py                      # 1000 steps, utd 4 and 16
     python benchmarks/realtime_pacing.py --steps 300 --utd 4  # a quick look
@@ -30,7 +31,8 @@ PERIOD_S = 1 / 7
 def run(steps: int, utd: float, seed: int, out: pathlib.Path, task: str) -> dict:
     folder = out / f"utd-{utd:g}"
     command = [sys.executable, "-m", "reshil.cli", "train", "res_hil", f"task={task}",
-               f"seed={seed}", "learner_mode=async", "realtime=on", f"utd_ratio={utd}",
+               f"seed={seed}", "collection.learner_mode=async", "collection.realtime=on",
+               f"learner.utd_ratio={utd}",
                f"budget_transitions_override={steps}", "--out", str(folder), "--overwrite",
                "--quiet"]
     started = time.perf_counter()

@@ -1,10 +1,10 @@
 """Updates per second of the Res-HIL learner: ``TD3BCResidualLoss`` (its two critics
 evaluated with ``torch.vmap``, TorchRL's default, or in a plain loop, ``deactivate_vmap``;
-Adam as torch's fused kernel, the ``fused_adam=true`` default, or the per-tensor loop)
+Adam as torch's fused kernel, the ``learner.fused_adam=true`` default, or the per-tensor loop)
 against a plain-PyTorch update of the same networks and the same math, measured in one
 run.
 
-One update = critic step (both critics, MSE, grad-norm clip 10), and every ``policy_delay``
+One update = critic step (both critics, MSE, grad-norm clip 10), and every ``learner.policy_delay``
 updates an actor step (-Q1 + residual penalty + masked BC, clip 1) and a soft target update.
 
     python benchmarks/update_speed.py                 # 1 thread, batch 64, 256x256 MLPs

@@ -6,25 +6,32 @@ beside the online methods.
     reshil train act_100 task=peg_in_hole_easy seed=0        # ACT-100
 
 The base is the one ``res_hil`` (ACT-20) and ``resfit`` (ACT-100) start from: the same
-cached cell for the same task, seed and ``n_demos``.
+cached cell for the same task, seed and ``base.n_demos``.
 """
 
 from __future__ import annotations
 
+# What `reshil train RECIPE --help` and `--print-config` read (DEFAULTS, PRESETS) imports
+# nothing heavy: torch and TorchRL are imported where the recipe builds (~4 s of imports).
 import functools
+from typing import TYPE_CHECKING
 
-from reshil import base_policy, keys, tasks
 from reshil.config import TrainConfig
-from reshil.networks import make_residual_actor
-from reshil.train import Setup
 
-from .common import evaluation_env, frozen_base, resolve_base, run_as_script
+if TYPE_CHECKING:
+    from reshil.train import Setup
 
 DEFAULTS: dict = {"operator": "none"}
-PRESETS: dict[str, dict] = {"act_100": {"n_demos": 100}}
+PRESETS: dict[str, dict] = {"act_100": {"base.n_demos": 100}}
 
 
 def build(config: TrainConfig, *, progress: bool = True) -> Setup:
+    from reshil import base_policy, keys, tasks
+    from reshil.networks import make_residual_actor
+    from reshil.train import Setup
+
+    from .common import evaluation_env, frozen_base, resolve_base
+
     base_path, _ = resolve_base(config, progress=progress)
     base = base_policy.load_checkpoint(base_path)
     eval_env = evaluation_env(config, functools.partial(frozen_base, base))
@@ -34,7 +41,8 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
                                 zero_init=True)
     return Setup(
         env=eval_env, policy=actor, actor=actor, eval_env=eval_env,
-        eval_configs=tasks.evaluation_configs(eval_env, config.eval_episodes, config.eval_seed),
+        eval_configs=tasks.evaluation_configs(eval_env, config.evaluation.episodes,
+                                              config.evaluation.seed),
         set_configs=lambda configs: tasks.set_next_configs(eval_env, configs),
         learner=None, buffers=None, random_states={},
         policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
@@ -45,4 +53,6 @@ __all__ = ["DEFAULTS", "PRESETS", "build"]
 
 
 if __name__ == "__main__":
+    from .common import run_as_script
+
     run_as_script("act")

@@ -17,9 +17,8 @@ from torchrl.envs import Compose, TransformedEnv
 
 from reshil import base_policy, demos, keys, tasks
 from reshil.buffers import label_demonstrations
-from reshil.config import CONTROL_HZ, TrainConfig
+from reshil.config import CONTROL_HZ, ACTConfig, TrainConfig
 from reshil.realtime import RealTimePacing
-from reshil.shaping import InterventionRewardTransform, ShapingConfig
 from reshil.storing import STORED_KEYS
 from reshil.transforms import InterventionTransform, ResidualActionTransform, TransitionCounter
 
@@ -42,23 +41,27 @@ def demonstrations(task: str, n_demos: int, seed: int, cache: str | pathlib.Path
     return dataset
 
 
-def base_checkpoint(task: str, n_demos: int, seed: int, cache: str | pathlib.Path, *,
-                    iterations: int, progress: bool = True,
+def base_checkpoint(task: str, n_demos: int, cache: str | pathlib.Path, act: ACTConfig, *,
+                    progress: bool = True,
                     threads_for_pretraining: int = os.cpu_count() or 1) -> pathlib.Path:
-    """An ACT base policy trained on ``demonstrations(...)``, pretrained once and cached."""
-    cell = cache_cell(cache, task, n_demos, seed)
+    """An ACT base policy pretrained with ``act`` (its seed picks the cell and the
+    demonstrations) on ``demonstrations(...)``, once, and cached. A cached base made with
+    other settings is refused: its cell is keyed by task, demonstrations and seed only."""
+    cell = cache_cell(cache, task, n_demos, act.seed)
     path = cell / "act.pt"
     if path.is_file():
         made = base_policy.load_checkpoint(path, task=task)
-        if made["config"]["iterations"] != iterations:
-            raise ValueError(f"{path} was pretrained for {made['config']['iterations']} "
-                             f"iterations, not {iterations}; use another base_cache or "
-                             "base_iterations_per_demo")
+        wanted = dataclasses.asdict(act)
+        differ = [f"act.{name}={made['config'].get(name)!r} (asked: {value!r})"
+                  for name, value in wanted.items() if made["config"].get(name) != value]
+        if differ:
+            raise ValueError(f"{path} was pretrained with {', '.join(differ)}; use another "
+                             "base.cache, or the settings it was made with")
         return path
-    data, metadata = demos.load_dataset(demonstrations(task, n_demos, seed, cache,
+    data, metadata = demos.load_dataset(demonstrations(task, n_demos, act.seed, cache,
                                                        progress=progress))
-    config = base_policy.ACTConfig(iterations=iterations, seed=seed)
-    bar = _bar(iterations, f"pretrain ACT on {n_demos} demos", "it", progress)
+    config = act
+    bar = _bar(act.iterations, f"pretrain ACT on {n_demos} demos", "it", progress)
     threads = torch.get_num_threads()
     torch.set_num_threads(threads_for_pretraining)  # nothing else runs yet: every core
     try:
@@ -71,16 +74,16 @@ def base_checkpoint(task: str, n_demos: int, seed: int, cache: str | pathlib.Pat
 
 
 def demo_dataset(config: TrainConfig, *, progress: bool = True) -> pathlib.Path:
-    """The run's demonstrations: ``config.demos`` (a dataset of the run's task, e.g.
+    """The run's demonstrations: ``config.base.demos`` (a dataset of the run's task, e.g.
     teleoperated with ``reshil demos record``), or the scripted demonstrator's, cached."""
-    if not config.demos:
-        return demonstrations(config.task, config.n_demos, config.seed, config.base_cache,
+    if not config.base.demos:
+        return demonstrations(config.task, config.base.n_demos, config.seed, config.base.cache,
                               progress=progress)
-    _, metadata = demos.load_dataset(config.demos)  # clear errors for what is not one
+    _, metadata = demos.load_dataset(config.base.demos)  # clear errors for what is not one
     if metadata["task"] != config.task:
-        raise ValueError(f"demos={config.demos} holds {metadata['task']} demonstrations, "
-                         f"not {config.task}")
-    return pathlib.Path(config.demos)
+        raise ValueError(f"base.demos={config.base.demos} holds {metadata['task']} "
+                         f"demonstrations, not {config.task}")
+    return pathlib.Path(config.base.demos)
 
 
 def resolve_base(config: TrainConfig, *, progress: bool = True
@@ -88,19 +91,21 @@ def resolve_base(config: TrainConfig, *, progress: bool = True
     """(base checkpoint, demo dataset) for a run: given, or made and cached. What is given
     is checked before anything is collected or pretrained."""
     tasks.check_task_name(config.task)
-    if config.base_checkpoint:
-        base_policy.load_checkpoint(config.base_checkpoint, task=config.task)
-    if config.demos and not config.base_checkpoint:
-        raise ValueError(f"demos={config.demos} needs the base policy trained on them: run "
-                         f"`reshil pretrain --task {config.task} --demos {config.demos} "
-                         "--out CKPT` and pass base_checkpoint=CKPT")
+    if config.base.checkpoint:
+        base_policy.load_checkpoint(config.base.checkpoint, task=config.task)
+    if config.base.checkpoint and config.act != ACTConfig():
+        raise ValueError("act.* settings make a base policy, base.checkpoint gives one: set "
+                         "one or the other")
+    if config.base.demos and not config.base.checkpoint:
+        raise ValueError(f"base.demos={config.base.demos} needs the base policy trained on "
+                         f"them: run `reshil pretrain --task {config.task} --demos "
+                         f"{config.base.demos} "
+                         "--out CKPT` and pass base.checkpoint=CKPT")
     dataset = demo_dataset(config, progress=progress)
-    if config.base_checkpoint:
-        return pathlib.Path(config.base_checkpoint), dataset
-    return base_checkpoint(config.task, config.n_demos, config.seed, config.base_cache,
-                           iterations=base_policy.scaled_iterations(
-                               config.n_demos, config.base_iterations_per_demo),
-                           progress=progress), dataset
+    if config.base.checkpoint:
+        return pathlib.Path(config.base.checkpoint), dataset
+    return base_checkpoint(config.task, config.base.n_demos, config.base.cache,
+                           config.pretraining(), progress=progress), dataset
 
 
 def demo_transitions(dataset: pathlib.Path, base: TensorDictBase) -> TensorDictBase:
@@ -116,13 +121,6 @@ def demo_transitions(dataset: pathlib.Path, base: TensorDictBase) -> TensorDictB
     return labelled.select(*STORED_KEYS)
 
 
-def shaping(config: TrainConfig) -> InterventionRewardTransform:
-    """The intervention-aware reward shaping of ``config``, as a replay-buffer transform."""
-    return InterventionRewardTransform(ShapingConfig(
-        lambda_int=config.lambda_int, rho=config.shaping_rho,
-        penalised_steps=config.shaping_steps, penalised_onsets=config.shaping_onsets))
-
-
 def nobody(observation, proposed_action):
     """The operator of a run without one: never intervenes (keeps the stored layout)."""
     return None
@@ -131,7 +129,7 @@ def nobody(observation, proposed_action):
 def make_operator(config: TrainConfig, env):
     """The operator of ``config.operator`` watching ``env`` (a ``tasks.make_env`` env)."""
     if config.operator == "sim":
-        return tasks.SimulatedOperator(env, seed=config.seed)
+        return tasks.SimulatedOperator(env, config.sim_operator, seed=config.seed)
     if config.person_in_loop:
         from reshil import teleop
 
@@ -144,7 +142,7 @@ class CollectionEnv:
     """Makes the collection env: the task, the operator (if any) seeing
     ``clip(a_base + a_res)`` and able to take over, ``make_base()`` writing ``a_base``,
     7 Hz wall-clock pacing when ``config.is_realtime()``, and a transition counter.
-    Picklable, so that an actor process (``learner_mode=async``) makes its own."""
+    Picklable, so that an actor process (``collection.learner_mode=async``) makes its own."""
 
     config: TrainConfig
     make_base: Callable[[], TensorDictModuleBase]
@@ -176,14 +174,15 @@ class FrozenBase:
 
 
 def evaluation_env(config: TrainConfig, make_base: Callable[..., TensorDictModuleBase]):
-    """The evaluation env, with its own base and no operator: ``eval_batch`` sub-envs side
+    """The evaluation env, with its own base and no operator: ``evaluation.batch`` sub-envs side
     by side (``tasks.make_batched_env``, one base over the batch, ``make_base(num_envs=B)``),
-    or one env when ``eval_batch`` is 1."""
-    batch = min(config.eval_batch, config.eval_episodes)
+    or one env when ``evaluation.batch`` is 1."""
+    batch = min(config.evaluation.batch, config.evaluation.episodes)
     if batch == 1:
-        env = tasks.make_env(config.task, seed=config.eval_seed)
+        env = tasks.make_env(config.task, seed=config.evaluation.seed)
     else:
-        env = TransformedEnv(tasks.make_batched_env(config.task, batch, seed=config.eval_seed))
+        env = TransformedEnv(tasks.make_batched_env(config.task, batch,
+                                                    seed=config.evaluation.seed))
     env.append_transform(ResidualActionTransform(make_base(num_envs=batch)))
     return env
 
@@ -214,8 +213,8 @@ def envs(config: TrainConfig, make_base: Callable[..., TensorDictModuleBase]) ->
         random_states[f"eval-{index}"] = generator
     return {"env": env, "make_env": factory, "eval_env": eval_env,
             "random_states": random_states, "episode_start": episode_start,
-            "eval_configs": tasks.evaluation_configs(eval_env, config.eval_episodes,
-                                                     config.eval_seed),
+            "eval_configs": tasks.evaluation_configs(eval_env, config.evaluation.episodes,
+                                                     config.evaluation.seed),
             "set_configs": lambda configs: tasks.set_next_configs(eval_env, configs)}
 
 
@@ -243,4 +242,4 @@ def _bar(total: int, desc: str, unit: str, enabled: bool):
 
 __all__ = ["CollectionEnv", "FrozenBase", "base_checkpoint", "cache_cell", "demo_dataset",
            "demo_transitions", "demonstrations", "envs", "frozen_base", "make_operator",
-           "nobody", "resolve_base", "run_as_script", "shaping"]
+           "nobody", "resolve_base", "run_as_script"]

@@ -19,81 +19,93 @@ kept. The update-to-data ratio is the shared 4.
 
 from __future__ import annotations
 
+# What `reshil train RECIPE --help` and `--print-config` read (DEFAULTS, PRESETS) imports
+# nothing heavy: torch and TorchRL are imported where the recipe builds (~4 s of imports).
 import functools
+from typing import TYPE_CHECKING
 
-from tensordict.nn import TensorDictModule, TensorDictSequential
-from torch import nn
-from torchrl.objectives import ValueEstimators
-
-from reshil import base_policy, demos, keys, tasks
-from reshil.base_policy import ZeroBasePolicy
-from reshil.buffers import PairedReplayBuffer
 from reshil.config import TrainConfig
-from reshil.loss import SACLossNoEntropyBackup
-from reshil.networks import make_critic, make_gaussian_actor
-from reshil.storing import StoredLayout, on_extend
-from reshil.learners import resolve_device, SACLearner, seed_everything
-from reshil.train import Setup
 
-from .common import demo_dataset, demo_transitions, envs, run_as_script, shaping
-
-ACTION_DIM = tasks.ACTION_DIM  # the tasks' relative Cartesian motion
+if TYPE_CHECKING:
+    from reshil.train import Setup
 
 DEFAULTS: dict = {
-    "lambda_int": 0.0, "lambda_bc": 0.0, "lambda_res": 0.0,
-    "gamma": 0.97, "batch_size": 256, "actor_lr": 3e-4, "critic_lr": 3e-4, "tau": 0.005,
-    "policy_delay": 2, "critic_layer_norm": True, "alpha_init": 0.01,
-    "target_entropy_per_dim": -0.5, "backup_entropy": False,
-    "exploration_noise": 0.0,  # SAC explores by sampling its policy
+    "shaping.lambda_int": 0.0, "td3.lambda_bc": 0.0, "td3.lambda_res": 0.0,  # none of them
+    "learner.gamma": 0.97, "learner.actor_lr": 3e-4, "learner.critic_lr": 3e-4,
+    "learner.tau": 0.005, "learner.policy_delay": 2, "replay.batch_size": 256,
+    "networks.critic_layer_norm": True,
+    "sac.alpha_init": 0.01, "sac.target_entropy_per_dim": -0.5, "sac.backup_entropy": False,
+    "collection.exploration_noise": 0.0,  # SAC explores by sampling its policy
 }
 
 
 def build(config: TrainConfig, *, progress: bool = True) -> Setup:
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+    from torch import nn
+    from torchrl.objectives import ValueEstimators
+
+    from reshil import base_policy, demos, keys, tasks
+    from reshil.base_policy import ZeroBasePolicy
+    from reshil.buffers import PairedReplayBuffer
+    from reshil.learners import SACLearner, resolve_device, seed_everything
+    from reshil.loss import SACLossNoEntropyBackup
+    from reshil.networks import make_critic, make_gaussian_actor
+    from reshil.shaping import InterventionRewardTransform
+    from reshil.storing import StoredLayout, on_extend
+    from reshil.train import Setup
+
+    from .common import demo_dataset, demo_transitions, envs
+
+    action_dim = tasks.ACTION_DIM  # the tasks' relative Cartesian motion
     device = resolve_device(config.device)
     dataset = demo_dataset(config, progress=progress)
     seed_everything(config.seed)
 
-    environments = envs(config, functools.partial(ZeroBasePolicy, ACTION_DIM))
+    environments = envs(config, functools.partial(ZeroBasePolicy, action_dim))
     observation_dim = environments["eval_env"].observation_spec[keys.OBSERVATION].shape[-1]
     data, _ = demos.load_dataset(dataset)
     stats = base_policy.normalisation(data[keys.OBSERVATION].float(),
                                       data[keys.ACTION].float())
     normalise = {"observation_loc": stats["observation_mean"],
                  "observation_scale": stats["observation_std"]}
-    actor = make_gaussian_actor(observation_dim, ACTION_DIM, hidden=config.hidden_sizes,
+    networks, sac = config.networks, config.sac
+    actor = make_gaussian_actor(observation_dim, action_dim, hidden=networks.hidden_sizes,
                                 activation=nn.Tanh, layer_norm=True, **normalise)
-    critic = make_critic(observation_dim, ACTION_DIM, hidden=config.hidden_sizes,
-                         layer_norm=config.critic_layer_norm, activation=nn.Tanh, **normalise)
+    critic = make_critic(observation_dim, action_dim, hidden=networks.hidden_sizes,
+                         layer_norm=networks.critic_layer_norm, activation=nn.Tanh, **normalise)
     loss = SACLossNoEntropyBackup(
-        actor, critic, num_qvalue_nets=2, alpha_init=config.alpha_init,
-        target_entropy=config.target_entropy_per_dim * ACTION_DIM,
-        backup_entropy=config.backup_entropy)
+        actor, critic, num_qvalue_nets=2, alpha_init=sac.alpha_init,
+        target_entropy=sac.target_entropy_per_dim * action_dim,
+        backup_entropy=sac.backup_entropy)
     # Q on the executed action (the human's where it acted); the shaped reward equals the
-    # task's, lambda_int being 0. (SACLoss would take the actor's output key for action.)
+    # task's, shaping.lambda_int being 0. (SACLoss would take the actor's output key for action.)
     loss.set_keys(action=keys.ACTION, reward=keys.REWARD_SHAPED)
-    loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=config.learner.gamma)
     loss.to(device)
     actor.to(device)
 
     # Collected batches in, stored rows out: the stored layout, then the shaping (with
     # lambda_int 0 it only holds rows back as Res-HIL's does, so both store alike).
-    buffers = PairedReplayBuffer(config.buffer_capacity, demo_fraction=config.demo_fraction,
-                                 transform=on_extend(StoredLayout(), shaping(config)))
-    buffers.extend_demos(demo_transitions(dataset, ZeroBasePolicy(ACTION_DIM)))
+    buffers = PairedReplayBuffer(
+        config.replay.capacity, demo_fraction=config.replay.demo_fraction,
+        transform=on_extend(StoredLayout(), InterventionRewardTransform(config.shaping)))
+    buffers.extend_demos(demo_transitions(dataset, ZeroBasePolicy(action_dim)))
     # SAC explores by sampling its own distribution (the collector's RANDOM exploration).
     policy = TensorDictSequential(actor, TensorDictModule(
         nn.Identity(), in_keys=[keys.ACTION_RESIDUAL], out_keys=[keys.ACTION]))
 
     return Setup(
         **environments, policy=policy, actor=actor,
-        learner=SACLearner(loss, config), buffers=buffers, device=device,
+        learner=SACLearner(loss, config.learner), buffers=buffers, device=device,
         policy_file={"task": config.task, "base_checkpoint": None, "actor_kind": "gaussian",
                      "base_demonstrations": None, "observation_dim": int(observation_dim),
-                     "action_dim": ACTION_DIM, "hidden_sizes": list(config.hidden_sizes)})
+                     "action_dim": action_dim, "hidden_sizes": list(networks.hidden_sizes)})
 
 
 __all__ = ["DEFAULTS", "build"]
 
 
 if __name__ == "__main__":
+    from .common import run_as_script
+
     run_as_script("hil_serl")

@@ -21,20 +21,23 @@ update-to-data ratio is the shared 4 (ResFiT's own is 4 too).
 
 from __future__ import annotations
 
-from .common import run_as_script
 from .res_hil import build
 
 DEFAULTS: dict = {
-    "n_demos": 100, "operator": "none",
-    "lambda_bc": 0.0, "lambda_res": 0.0, "lambda_int": 0.0, "n_step": 3,
-    "gamma": 0.99, "batch_size": 256, "actor_lr": 1e-6, "critic_lr": 1e-4,
-    "residual_scale": 0.1, "exploration_noise": 0.05, "policy_noise": 0.05,
-    "noise_clip": 0.3, "policy_delay": 4, "grad_clip_actor": 1.0, "grad_clip_critic": 1.0,
-    "critic_layer_norm": True, "critic_warmup_updates": 1000,
+    "base.n_demos": 100, "operator": "none", "shaping.lambda_int": 0.0,
+    "td3.lambda_bc": 0.0, "td3.lambda_res": 0.0, "td3.policy_noise": 0.05, "td3.noise_clip": 0.3,
+    "replay.n_step": 3, "replay.batch_size": 256,
+    "learner.gamma": 0.99, "learner.actor_lr": 1e-6, "learner.critic_lr": 1e-4,
+    "learner.policy_delay": 4, "learner.grad_clip_actor": 1.0, "learner.grad_clip_critic": 1.0,
+    "learner.critic_warmup_updates": 1000,
+    "networks.residual_scale": 0.1, "networks.critic_layer_norm": True,
+    "collection.exploration_noise": 0.05,
 }
 
 __all__ = ["DEFAULTS", "build"]
 
 
 if __name__ == "__main__":
+    from .common import run_as_script
+
     run_as_script("resfit")

@@ -24,13 +24,10 @@ from torchrl.objectives import ACTLoss
 
 import reshil
 from reshil import files, keys
+from reshil.settings import ITERATIONS_PER_DEMO, ACTConfig
 
 CHECKPOINT_FORMAT = "reshil-act-1"
 STD_FLOOR = 1e-3  # normalisation: features that barely vary in the demos stay finite
-# Pretraining length scales with the data: the same number of passes over 20 or 100 demos
-# (~170 epochs of batch-64 rows). A fixed 2000 iterations left ACT-100 at ~34 epochs,
-# under-trained: 42% against 84% with 10,000 iterations (easy, seed 0; docs/results.md).
-ITERATIONS_PER_DEMO = 100
 
 
 def scaled_iterations(n_demos: int, per_demo: int = ITERATIONS_PER_DEMO) -> int:
@@ -38,39 +35,6 @@ def scaled_iterations(n_demos: int, per_demo: int = ITERATIONS_PER_DEMO) -> int:
     if n_demos < 1 or per_demo < 1:
         raise ValueError(f"n_demos and per_demo must be >= 1, got {n_demos} and {per_demo}")
     return n_demos * per_demo
-
-
-@dataclasses.dataclass(frozen=True)
-class ACTConfig:
-    """ACT size and training. The defaults are the small ACT measured here at ~1 ms
-    per inference step and ~140 ms per batch-64 iteration on one core (the class defaults,
-    10.6M parameters, cost ~990 ms per iteration)."""
-
-    chunk_size: int = 16  # actions per prediction (2.3 s at 7 Hz)
-    hidden_dim: int = 128
-    num_encoder_layers: int = 2
-    num_decoder_layers: int = 2
-    nheads: int = 8
-    latent_dim: int = 32
-    dropout: float = 0.1
-    kl_weight: float = 10.0  # ACT's value
-    lr: float = 1e-4
-    weight_decay: float = 1e-4
-    batch_size: int = 64
-    iterations: int = 2000  # scaled_iterations(20); callers scale it with the data
-    temporal_ensemble_k: float = 0.01  # ACT's exp(-k i) weights, oldest prediction first
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("chunk_size", "hidden_dim", "num_encoder_layers", "num_decoder_layers",
-                     "batch_size", "iterations"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.hidden_dim % self.nheads:
-            raise ValueError(f"hidden_dim ({self.hidden_dim}) must be divisible by nheads "
-                             f"({self.nheads})")
-        if self.temporal_ensemble_k < 0:
-            raise ValueError(f"temporal_ensemble_k must be >= 0, got {self.temporal_ensemble_k}")
 
 
 def chunk_targets(actions: torch.Tensor, episode: torch.Tensor, chunk: int) -> torch.Tensor:

@@ -36,13 +36,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     from reshil import task_tools, tasks
 
-    if args.task is None:
+    if args.task is None or args.policy.startswith("run:"):
         return _eval_run(args)
     args.episodes = 50 if args.episodes is None else args.episodes
     args.seed = 0 if args.seed is None else args.seed
     tasks.check_task_name(args.task)
-    if args.policy not in task_tools.POLICY_NAMES and \
-            not args.policy.startswith(("base:", "run:")):
+    if args.policy not in task_tools.POLICY_NAMES and not args.policy.startswith("base:"):
         raise ValueError(f"unknown policy {args.policy!r}; valid policies: "
                          f"{', '.join(task_tools.POLICY_NAMES)}, base:CKPT, run:RUN_DIR")
     if args.episodes < 1:
@@ -87,8 +86,9 @@ def _ignore_torchrl_deprecations() -> None:
 
 
 def _eval_run(args: argparse.Namespace) -> int:
-    """``reshil eval --policy run:DIR`` with no ``--task``: the run's own recipe and
-    evaluation env (any recipe, reshil's tasks or not), no operator."""
+    """``reshil eval --policy run:DIR``: the run's final policy in its own recipe's
+    evaluation env (any recipe, reshil's tasks or not), as its training evaluated it: no
+    operator, no exploration noise. ``--task``, if given, must be the run's."""
     _ignore_torchrl_deprecations()
     from reshil import evaluation
 
@@ -96,8 +96,9 @@ def _eval_run(args: argparse.Namespace) -> int:
         raise ValueError("give --task, or --policy run:RUN_DIR to evaluate a run in its own "
                          "recipe's evaluation env")
     if args.operator:
-        raise ValueError("--operator needs --task (a run's own evaluation has no operator)")
-    summary = evaluation.evaluate_run(args.policy.removeprefix("run:"),
+        raise ValueError("--operator joins expert, random, zero and base: policies; a run's "
+                         "policy is evaluated as its training evaluated it, with no operator")
+    summary = evaluation.evaluate_run(args.policy.removeprefix("run:"), task=args.task,
                                       episodes=args.episodes, seed=args.seed,
                                       progress=not args.quiet)
     if args.json:
@@ -224,12 +225,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     import pathlib
 
     _ignore_torchrl_deprecations()
-    import torch
-
-    from reshil import files, recipes, report, run_folder, train
+    # Only what resolves the config, before --print-config returns: torch and TorchRL take
+    # seconds to import.
+    from reshil import recipes
     from reshil.config import TrainConfig
 
     if args.resume:
+        from reshil import run_folder
+
         # argparse reads the first key=value after --resume DIR as the recipe
         overrides = [*([args.recipe] if args.recipe and "=" in args.recipe else []),
                      *args.overrides]
@@ -245,8 +248,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         saved = folder.read_config()
         recipe, run_dir = saved["recipe"], pathlib.Path(args.resume)
         module, _ = recipes.resolve(recipe)
-        config = TrainConfig.from_overrides(overrides, base=saved["config"])
-        before = TrainConfig.from_dict(saved["config"]).budget_transitions()
+        before = TrainConfig.from_dict(saved["config"])
+        config = TrainConfig.from_overrides(overrides, base=before.to_flat())
+        before = before.budget_transitions()
         if overrides and config.budget_transitions() == before:
             raise ValueError(f"the budget stays at {before} transitions (with "
                              "budget_transitions_override > 0, that key sets it; "
@@ -263,6 +267,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         run_dir = pathlib.Path(args.out or f"runs/train/{recipe}-{config.task}-seed{config.seed}")
         if args.print_config:
             return _print_config(recipe, config, run_dir)
+        from reshil import files, run_folder
+
         folder = run_folder.RunFolder(run_dir)
         files.check_output_folder(run_dir)
         if folder.holds_run() and not args.overwrite:
@@ -271,6 +277,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if folder.holds_foreign_files():
             raise FileExistsError(f"{run_dir} holds files that are not a reshil run; give "
                                   "another --out (--overwrite replaces only a run)")
+    import torch
+
+    from reshil import files, report, run_folder, train
+
     run_folder.check_logger(config.logger)
     torch.set_num_threads(config.threads)  # the env and the learner share the cores
     replace = not args.resume and args.overwrite and folder.holds_run()
@@ -408,32 +418,35 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
         description="Evaluate a policy on a fixed list of initial configurations of a task. "
                     "The list is derived from --seed and is the same for every policy, so "
                     "results are comparable across policies and methods.")
-    eval_parser.add_argument("--task", help="task name (see `reshil tasks`); without it, "
-                                            "--policy run:RUN_DIR is evaluated in its own "
-                                            "recipe's evaluation env (any recipe, reshil's "
-                                            "tasks or not; the run's episodes and seed "
-                                            "unless given)")
+    eval_parser.add_argument("--task", help="task name (see `reshil tasks`); needed but for "
+                                            "--policy run:RUN_DIR, which is evaluated in its "
+                                            "own recipe's evaluation env (any recipe, "
+                                            "reshil's tasks or not; the run's episodes and "
+                                            "seed unless given; --task must then be the "
+                                            "run's)")
     eval_parser.add_argument(
         "--policy", required=True,
         help="expert (scripted, privileged state), random (uniform actions), zero "
              "(stand still), base:CKPT (a pretrained ACT base policy, `reshil pretrain`), or "
-             "run:RUN_DIR (a training run's final base + residual policy, `reshil train`)")
+             "run:RUN_DIR (a training run's final policy, `reshil train`, evaluated as its "
+             "training evaluated it)")
     eval_parser.add_argument(
         "--operator", choices=["sim"], default=None,
-        help="put the simulated operator in the loop: it takes over when the motion is "
-             "likely to fail and releases once the task is recoverable")
+        help="put the simulated operator in the loop (not with run:): it takes over when the "
+             "motion is likely to fail and releases once the task is recoverable")
     eval_parser.add_argument("--episodes", type=_positive, default=None,
                              help="number of episodes (default: 50, the paper's protocol; "
-                                  "a run's own evaluation: its eval_episodes)")
+                                  "a run: its evaluation.episodes)")
     eval_parser.add_argument("--seed", type=_seed, default=None,
                              help="fixes the initial configurations, the random policy and "
-                                  "the operator (default: 0; a run's own evaluation: its "
-                                  "eval_seed)")
+                                  "the operator (default: 0; a run: its evaluation.seed)")
     eval_parser.add_argument("--json", action="store_true",
                              help="print one JSON object: episodes, success_rate, "
                                   "mean_cycle_time_s, intervention_ratio, mean_return, "
                                   "failures, episodes_taken_over, takeovers (by the "
-                                  "operator's reason)")
+                                  "operator's reason); for run: recipe, task, episodes, "
+                                  "transitions, success_rate, mean_cycle_time_s, "
+                                  "mean_abs_residual")
     eval_parser.add_argument("--quiet", action="store_true", help="no progress bar")
     eval_parser.set_defaults(func=_cmd_eval)
 
@@ -517,7 +530,9 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
     pretrain_parser.add_argument("--task", required=True, help="task the demos are of")
     pretrain_parser.add_argument("--demos", required=True, help="dataset directory")
     pretrain_parser.add_argument("--out", required=True, help="checkpoint file to write")
-    defaults = ACT_DEFAULTS
+    from reshil.config import ACTConfig  # light: no torch
+
+    defaults = ACTConfig()
     pretrain_parser.add_argument(
         "--iterations", type=_positive, default=None,
         help="training iterations (default: 100 per demonstration, e.g. 2000 for 20 demos)")
@@ -538,8 +553,8 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
                     "7 Hz, with the learner in parallel). The run folder gets config.json, metrics.csv (one row per "
                     "evaluation point), success/intervention plots, policy.pt and "
                     "checkpoints; --resume continues a run that was stopped. The base "
-                    "policy comes from base_checkpoint=CKPT, or is made on the fly "
-                    "(n_demos demos, ACT pretraining) and cached under base_cache.")
+                    "policy comes from base.checkpoint=CKPT, or is made on the fly "
+                    "(base.n_demos demos, ACT pretraining) and cached under base.cache.")
     train_parser.add_argument("recipe", nargs="?", help="recipe or preset name (below)")
     train_parser.add_argument("overrides", nargs="*", metavar="key=value",
                               help="config values over the recipe's (keys below)")
@@ -559,16 +574,6 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-class _ACTDefaults:
-    """ACTConfig's defaults for --help without importing torch at parser build time."""
-
-    def __getattr__(self, name: str):
-        from reshil.base_policy import ACTConfig
-
-        return getattr(ACTConfig(), name)
-
-
-ACT_DEFAULTS = _ACTDefaults()
 
 
 def _one_line(error: BaseException) -> str:

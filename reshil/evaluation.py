@@ -5,7 +5,6 @@ evaluation env (``evaluate_run``)."""
 
 from __future__ import annotations
 
-import dataclasses
 import pathlib
 from typing import TYPE_CHECKING, Callable
 
@@ -27,7 +26,7 @@ def evaluate_actor(setup: Setup, *, residual: bool = True) -> dict:
     without exploration noise and without the operator, on ``setup.eval_configs``.
     ``residual=False`` evaluates the base policy alone (a zero residual).
 
-    A batched ``eval_env`` (``eval_batch`` > 1) runs the configurations in waves of its
+    A batched ``eval_env`` (``evaluation.batch`` > 1) runs the configurations in waves of its
     batch size, one per sub-env, stepping only the sub-envs whose episode is still going
     (TorchRL's partial steps); an unbatched one runs them one after another."""
     episodes = _batched_episodes if setup.eval_env.batch_size else _episodes
@@ -111,22 +110,25 @@ def _batched_episodes(setup: Setup, act: Callable, max_steps: int = 100_000):
                    int(steps[row]) * width)
 
 
-def evaluate_run(run_dir: str | pathlib.Path, *, episodes: int | None = None,
-                 seed: int | None = None, progress: bool = False) -> dict:
+def evaluate_run(run_dir: str | pathlib.Path, *, task: str | None = None,
+                 episodes: int | None = None, seed: int | None = None,
+                 progress: bool = False) -> dict:
     """A run's final policy (``RUN_DIR/policy.pt``) evaluated as its training evaluated it:
     its recipe rebuilt from ``config.json`` (``reshil.recipes``), the actor's weights
     loaded, and ``evaluate_actor`` on the recipe's evaluation env, ``episodes`` fixed
-    configurations of ``seed`` (the run's ``eval_episodes`` and ``eval_seed`` when
-    omitted). Works for any recipe, reshil's tasks or not."""
+    configurations of ``seed`` (the run's ``evaluation.episodes`` and ``evaluation.seed`` when
+    omitted). Works for any recipe, reshil's tasks or not; ``task``, if given, must be the
+    run's."""
     from reshil import recipes
 
     folder = RunFolder(run_dir)
     saved = folder.read_config()
     module, _ = recipes.resolve(saved["recipe"])
-    config = TrainConfig.from_dict(saved["config"])
-    changes = {"eval_episodes": episodes, "eval_seed": seed}
-    config = dataclasses.replace(config, **{name: value for name, value in changes.items()
-                                            if value is not None})
+    changes = {"evaluation.episodes": episodes, "evaluation.seed": seed}
+    config = TrainConfig.from_dict(saved["config"]).with_values(
+        {name: value for name, value in changes.items() if value is not None})
+    if task is not None and task != config.task:
+        raise ValueError(f"{folder.path} was trained on {config.task!r}, not {task!r}")
     policy_path = folder.path / "policy.pt"
     if not policy_path.is_file():
         raise FileNotFoundError(f"{folder.path} holds no policy.pt (is it a training run?)")
@@ -139,7 +141,8 @@ def evaluate_run(run_dir: str | pathlib.Path, *, episodes: int | None = None,
 
     check_state_dict(setup.actor, policy["actor"], policy_path)
     setup.actor.load_state_dict(policy["actor"])
-    return {"recipe": saved["recipe"], "task": config.task, "episodes": config.eval_episodes,
-            "transitions": policy.get("transitions"), **evaluate_actor(setup)}
+    return {"recipe": saved["recipe"], "task": config.task,
+            "episodes": config.evaluation.episodes, "transitions": policy.get("transitions"),
+            **evaluate_actor(setup)}
 
 

@@ -30,11 +30,11 @@ def results_table(setup: Setup, config: TrainConfig, rows: list[dict], *, recipe
             f"{'-' if cycle is None else f'{cycle:.2f}'} |"])
     if demos is None:
         base, base_label = rows[0], "at the start (no base policy)"
-    elif config.zero_init:
+    elif config.networks.zero_init:
         base, base_label = rows[0], f"ACT-{demos} base"  # zero init executes a_base exactly
     else:
         base, base_label = evaluate_actor(setup, residual=False), f"ACT-{demos} base"
-    window = f"{config.eval_every_minutes:g} min"
+    window = f"{config.evaluation.every_minutes:g} min"
     first_window = rows[1]["intervention_ratio_window"] if len(rows) > 1 else None
 
     def cells(row: dict, ratio: float | None, when: str) -> str:

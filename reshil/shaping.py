@@ -16,38 +16,12 @@ until nothing later can change them, and is exact however the stream is cut into
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 from tensordict import TensorDictBase
 
 from reshil import keys
+from reshil.settings import ShapingConfig
 from reshil.storing import StreamTransform, rows_from_state, rows_to_state
-
-
-@dataclasses.dataclass(frozen=True)
-class ShapingConfig:
-    """The paper's appendix values by default.
-
-    Example:
-        >>> ShapingConfig(penalised_onsets=3).lambda_int
-        0.05
-    """
-
-    lambda_int: float = 0.05  # penalty scale, relative to the +10 / -2 sparse reward
-    rho: float = 0.6  # decay per step back from the onset
-    penalised_steps: int = 3  # I
-    penalised_onsets: int = 2  # K, per episode
-
-    def __post_init__(self) -> None:
-        if self.lambda_int < 0:
-            raise ValueError(f"lambda_int must be >= 0, got {self.lambda_int}")
-        if not 0 < self.rho <= 1:
-            raise ValueError(f"rho must be in (0, 1], got {self.rho}")
-        if self.penalised_steps < 0 or self.penalised_onsets < 0:
-            raise ValueError(
-                f"penalised_steps and penalised_onsets must be >= 0, got "
-                f"{self.penalised_steps} and {self.penalised_onsets}")
 
 
 def intervention_penalties(

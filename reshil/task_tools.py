@@ -1,7 +1,8 @@
 """Tools on reshil's simulated tasks, outside the TorchRL adapter (``reshil.tasks``): numpy
-policies on the raw tasks (the scripted expert, random, a frozen ACT base, a trained run),
-``evaluate`` (``reshil eval --task``, with the simulated operator if asked), rendering, and
-demonstration collection."""
+policies on the raw tasks (the scripted expert, which reads the simulator's state, random,
+zero, a frozen ACT base), ``evaluate`` (``reshil eval --task`` for those, with the simulated
+operator if asked), rendering, and demonstration collection. A trained run is evaluated
+the one way its training evaluated it: ``reshil.evaluation``."""
 
 from __future__ import annotations
 
@@ -15,7 +16,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
-from reshil.tasks import (flatten_observation, load, observation_keys)  # noqa: E402
+from reshil.tasks import (ACTION_DIM, flatten_observation, load,  # noqa: E402
+                          observation_keys)
 
 
 PolicyName = Literal["expert", "random", "zero"]
@@ -46,87 +48,22 @@ class BasePolicyRunner:
         return td["action_base"].double().numpy()
 
 
-class ResidualRunner:
-    """A trained run's final policy (``run:RUN_DIR``): its frozen base plus the residual
-    actor of ``RUN_DIR/policy.pt``, executing ``clip(a_base + a_res, -1, 1)``."""
-
-    def __init__(self, run_dir: str, env: reshil_envs.Environment, *, task: str) -> None:
-        import pathlib
-
-        from reshil.networks import make_residual_actor
-
-        from reshil import files
-        from reshil.base_policy import check_state_dict
-
-        path = pathlib.Path(run_dir) / "policy.pt"
-        if not path.is_file():
-            raise FileNotFoundError(f"{run_dir} holds no policy.pt (is it a training run?)")
-        saved = files.load_weights(path, what="run policy")
-        if not isinstance(saved, dict) or saved.get("format") != "reshil-residual-1":
-            raise ValueError(f"{path} is not a reshil residual policy")
-        for name, kind in (("task", str), ("observation_dim", int), ("action_dim", int),
-                           ("hidden_sizes", list), ("actor", dict)):
-            if not isinstance(saved.get(name), kind):
-                raise ValueError(f"{path}: {name!r} is missing or not a {kind.__name__}")
-        if saved["task"] != task:
-            raise ValueError(f"{run_dir} was trained on {saved['task']!r}, not {task!r}")
-        if saved.get("actor_kind") == "gaussian" or saved.get("base_checkpoint") is None:
-            # full-policy SAC (hil_serl): no base
-            from reshil.networks import make_gaussian_actor
-
-            self.base = None
-            self.action_dim = saved["action_dim"]
-            self.actor = make_gaussian_actor(saved["observation_dim"], saved["action_dim"],
-                                             hidden=saved["hidden_sizes"])
-        else:
-            if not isinstance(saved["base_checkpoint"], str) or \
-                    not isinstance(saved.get("residual_scale"), (int, float)):
-                raise ValueError(f"{path}: 'base_checkpoint' and 'residual_scale' must be a "
-                                 "path and a number")
-            self.base = BasePolicyRunner(saved["base_checkpoint"], env, task=task)
-            self.actor = make_residual_actor(saved["observation_dim"], saved["action_dim"],
-                                             hidden=saved["hidden_sizes"],
-                                             scale=saved["residual_scale"])
-        check_state_dict(self.actor, saved["actor"], path)
-        self.actor.load_state_dict(saved["actor"])
-        self.actor.eval()
-        self._keys = observation_keys(env)
-
-    def reset(self) -> None:
-        if self.base is not None:
-            self.base.reset()
-
-    @torch.no_grad()
-    def __call__(self, observation: dict) -> np.ndarray:
-        from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-        base = self.base(observation) if self.base is not None else np.zeros(self.action_dim)
-        flat = torch.as_tensor(flatten_observation(observation, self._keys), dtype=torch.float32)
-        with set_exploration_type(ExplorationType.DETERMINISTIC):  # as the loop evaluates
-            td = self.actor(TensorDict(observation=flat,
-                                       action_base=torch.as_tensor(base, dtype=torch.float32)))
-        residual = td["action_residual"].double().numpy()
-        return np.clip(base + residual, -1.0, 1.0)
-
-
 def make_policy(name: str, env: reshil_envs.Environment, *, seed: int, task: str | None = None
                 ) -> Callable[[dict], np.ndarray]:
     """A numpy policy by name: ``expert`` (scripted, privileged), ``random`` (uniform in the
-    action box), ``zero`` (stand still), ``base:CKPT`` (a pretrained ACT base policy),
-    ``run:RUN_DIR`` (a training run's final base + residual policy)."""
-    if name.startswith("run:"):
-        return ResidualRunner(name.removeprefix("run:"), env, task=task)
+    action box), ``zero`` (stand still), ``base:CKPT`` (a pretrained ACT base policy). A
+    trained run is evaluated as its training evaluated it (``reshil.evaluation``)."""
     if name.startswith("base:"):
         return BasePolicyRunner(name.removeprefix("base:"), env, task=task)
     if name == "expert":
         return reshil_envs.make_expert(env)
     if name == "random":
         random_state = np.random.RandomState(seed)
-        return lambda observation: random_state.uniform(-1.0, 1.0, 6)
+        return lambda observation: random_state.uniform(-1.0, 1.0, ACTION_DIM)
     if name == "zero":
-        return lambda observation: np.zeros(6)
+        return lambda observation: np.zeros(ACTION_DIM)
     raise ValueError(f"unknown policy {name!r}; valid policies: {', '.join(POLICY_NAMES)}, "
-                     "base:CKPT, run:RUN_DIR")
+                     "base:CKPT")
 
 
 def evaluate(
@@ -276,5 +213,5 @@ def summarise(results: list, **context) -> dict:
     }
 
 
-__all__ = ["BasePolicyRunner", "POLICY_NAMES", "ResidualRunner", "collect_demonstrations",
+__all__ = ["BasePolicyRunner", "POLICY_NAMES", "collect_demonstrations",
            "evaluate", "make_policy", "render_scene", "summarise"]

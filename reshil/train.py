@@ -2,7 +2,7 @@
 
 It reads top to bottom in the order it runs: collect a batch (exploration noise on the
 residual, the operator in the loop), store it (the buffers' transforms make stored rows of
-it: layout, reward shaping, n-step), update at ``utd_ratio`` (the recipe's learner), and
+it: layout, reward shaping, n-step), update at ``learner.utd_ratio`` (the recipe's learner), and
 at every evaluation point evaluate (``reshil.evaluation``), log, write the run folder
 (``reshil.run_folder``) and checkpoint. A resumed run goes on exactly as the one that
 never stopped (``Collection``, ``_restore``).
@@ -309,13 +309,13 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
             f"{counters.window_human / max(counters.window_transitions, 1):.2f}"),
             refresh=False)
         setup.buffers.extend(batch)
-        if len(setup.buffers.online) >= config.learning_starts:
-            counters.update_debt += batch.shape[0] * config.utd_ratio
+        if len(setup.buffers.online) >= config.learner.learning_starts:
+            counters.update_debt += batch.shape[0] * config.learner.utd_ratio
 
     def update() -> None:
         clock = time.perf_counter()
         counters.update_debt -= 1
-        sample = setup.buffers.sample(config.batch_size).to(setup.device)
+        sample = setup.buffers.sample(config.replay.batch_size).to(setup.device)
         terms.append(setup.learner.update(sample))
         counters.update_s += time.perf_counter() - clock
 
@@ -331,7 +331,8 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
         while counters.transitions < budget:
             clock = time.perf_counter()
             # Collect, then shape and store both buffers.
-            store(collection.batch(min(config.frames_per_batch, budget - counters.transitions)))
+            frames = min(config.collection.frames_per_batch, budget - counters.transitions)
+            store(collection.batch(frames))
             counters.collect_s += time.perf_counter() - clock
             # Update at the update-to-data ratio once learning has started.
             while counters.update_debt >= 1:
@@ -348,10 +349,10 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
 def _collect_and_learn_async(setup: Setup, config: TrainConfig, remaining: int,
                              store: Callable, update: Callable, counters: Counters,
                              rows: list[dict], evaluate_log_checkpoint: Callable) -> dict:
-    """``learner_mode=async``: an actor process (``reshil.actor``) collects while this
-    process stores what arrives and updates continuously, at most ``utd_ratio`` updates
+    """``collection.learner_mode=async``: an actor process (``reshil.actor``) collects while this
+    process stores what arrives and updates continuously, at most ``learner.utd_ratio`` updates
     per stored transition (the same updates as sync mode, at the learner's own pace).
-    Weights go to the actor every ``weight_sync_every`` updates. At an evaluation point
+    Weights go to the actor every ``collection.weight_sync_every`` updates. At an evaluation point
     the learner stops storing until it has done the updates owed up to there, so a row
     means what it means in sync mode (the same transitions and updates).
     Every transition the actor steps is stored: the check at the end raises if not.
@@ -360,10 +361,10 @@ def _collect_and_learn_async(setup: Setup, config: TrainConfig, remaining: int,
     from reshil.actor import ActorFinished, ActorProcess
 
     if setup.make_env is None:
-        raise ValueError("learner_mode=async needs the recipe's collection env factory "
+        raise ValueError("collection.learner_mode=async needs the recipe's collection env factory "
                          "(Setup.make_env)")
     actor = ActorProcess(setup.make_env, setup.policy, total_frames=remaining,
-                         frames_per_batch=min(config.frames_per_batch, remaining),
+                         frames_per_batch=min(config.collection.frames_per_batch, remaining),
                          seed=config.seed, threads=config.threads)
     first_index, received, finished = None, 0, None
     updates_since_sync = 0
@@ -393,7 +394,7 @@ def _collect_and_learn_async(setup: Setup, config: TrainConfig, remaining: int,
             if counters.update_debt >= 1:
                 update()
                 updates_since_sync += 1
-                if updates_since_sync >= config.weight_sync_every:
+                if updates_since_sync >= config.collection.weight_sync_every:
                     actor.publish(setup.policy)
                     updates_since_sync = 0
                 continue

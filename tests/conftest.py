@@ -25,10 +25,10 @@ def tiny(tmp_path_factory):
     data, metadata = demos.load_dataset(dataset)
     path = base_policy.save_checkpoint(cache / "tiny_act.pt",
                                        base_policy.pretrain(data, metadata, TINY_ACT))
-    return [f"base_checkpoint={path}", "n_demos=2", f"base_cache={cache}",
-            "budget_transitions_override=60", f"eval_every_minutes={30 / 420}",
-            "eval_episodes=2", "learning_starts=16", "hidden_sizes=32,32", "batch_size=16",
-            "utd_ratio=1"]
+    return [f"base.checkpoint={path}", "base.n_demos=2", f"base.cache={cache}",
+            "budget_transitions_override=60", f"evaluation.every_minutes={30 / 420}",
+            "evaluation.episodes=2", "learner.learning_starts=16", "networks.hidden_sizes=32,32",
+            "replay.batch_size=16", "learner.utd_ratio=1"]
 
 
 @pytest.fixture(scope="module", params=PEG_TASKS)

@@ -5,6 +5,8 @@ success signal and a 1-D action; ``tests/test_recipes.py`` trains it through
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
@@ -15,15 +17,15 @@ from reshil.buffers import PairedReplayBuffer
 from reshil.config import TrainConfig
 from reshil.loss import TD3BCResidualLoss
 from reshil.networks import make_critic, make_residual_actor
-from reshil.shaping import InterventionRewardTransform, ShapingConfig
+from reshil.shaping import InterventionRewardTransform
 from reshil.storing import StoredLayout, on_extend
 from reshil.learners import seed_everything, TD3Learner
 from reshil.train import Setup
 from reshil.transforms import InterventionTransform, ResidualActionTransform
 
 DEFAULTS = {"task": "Pendulum-v1", "operator": "none", "budget_transitions_override": 400,
-            "eval_episodes": 2, "eval_batch": 1, "learning_starts": 64, "batch_size": 32,
-            "hidden_sizes": (32, 32), "utd_ratio": 1.0}
+            "evaluation.episodes": 2, "evaluation.batch": 1, "learner.learning_starts": 64,
+            "learner.utd_ratio": 1.0, "replay.batch_size": 32, "networks.hidden_sizes": (32, 32)}
 
 
 def base_policy() -> TensorDictModule:
@@ -59,22 +61,23 @@ def demonstrations(env: TransformedEnv, steps: int = 64):
 def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     seed_everything(config.seed)
     env = make_env(config.seed, operator=True)
-    eval_env = make_env(config.eval_seed, operator=False)
-    actor = make_residual_actor(3, 1, hidden=config.hidden_sizes)
-    critic = make_critic(3, 1, hidden=config.hidden_sizes)
-    loss = TD3BCResidualLoss.res_hil(actor, critic, bounds=(-2.0, 2.0), gamma=config.gamma,
-                                     lambda_res=config.lambda_res, lambda_bc=config.lambda_bc)
-    buffers = PairedReplayBuffer(config.buffer_capacity, demo_fraction=config.demo_fraction,
-                                 transform=on_extend(StoredLayout(), InterventionRewardTransform(
-                                     ShapingConfig(lambda_int=config.lambda_int))))
+    eval_env = make_env(config.evaluation.seed, operator=False)
+    actor = make_residual_actor(3, 1, hidden=config.networks.hidden_sizes)
+    critic = make_critic(3, 1, hidden=config.networks.hidden_sizes)
+    loss = TD3BCResidualLoss.res_hil(actor, critic, bounds=(-2.0, 2.0),
+                                     gamma=config.learner.gamma,
+                                     **dataclasses.asdict(config.td3))
+    buffers = PairedReplayBuffer(
+        config.replay.capacity, demo_fraction=config.replay.demo_fraction,
+        transform=on_extend(StoredLayout(), InterventionRewardTransform(config.shaping)))
     buffers.extend_demos(demonstrations(make_env(config.seed + 1, operator=True)))
     policy = TensorDictSequential(actor, TensorDictModule(
         nn.Identity(), in_keys=[keys.ACTION_RESIDUAL], out_keys=[keys.ACTION]))
     return Setup(
         env=env, policy=policy, actor=actor, eval_env=eval_env,
-        eval_configs=list(range(config.eval_episodes)),
-        set_configs=lambda configs: eval_env.set_seed(config.eval_seed + configs[0]),
-        learner=TD3Learner(loss, config), buffers=buffers, random_states={},
+        eval_configs=list(range(config.evaluation.episodes)),
+        set_configs=lambda configs: eval_env.set_seed(config.evaluation.seed + configs[0]),
+        learner=TD3Learner(loss, config.learner), buffers=buffers, random_states={},
         success_key=None,
         policy_file={"task": config.task, "base_checkpoint": None, "observation_dim": 3,
-                     "action_dim": 1, "hidden_sizes": list(config.hidden_sizes)})
+                     "action_dim": 1, "hidden_sizes": list(config.networks.hidden_sizes)})

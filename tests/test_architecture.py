@@ -25,9 +25,10 @@ def _imports(path: pathlib.Path) -> set[str]:
 
 
 # The method's parts: they work on any TorchRL env, so they never import the adapter to
-# reshil's tasks (reshil.tasks) or the tasks themselves.
+# reshil's tasks (reshil.tasks), the tasks themselves, or reshil.config (whose TrainConfig
+# holds the simulated operator's settings); their settings are reshil.settings' sections.
 METHOD_PARTS = ("keys", "storing", "shaping", "nstep", "buffers", "loss", "networks",
-                "transforms", "files", "recipes")
+                "transforms", "files", "recipes", "settings", "learners")
 
 
 def _modules_imported(path: pathlib.Path) -> set[str]:
@@ -59,9 +60,10 @@ def import_violations(root: pathlib.Path) -> list[str]:
                                         for module in imported):
             found.append(f"{name} (the adapter) imports a policy or the task tools")
         if path.stem in METHOD_PARTS and \
-                any(module in ("reshil.tasks", "reshil_envs") or module.startswith(
-                    ("reshil.tasks.", "reshil_envs.")) for module in imported):
-            found.append(f"{name} imports the task adapter or the tasks")
+                any(module in ("reshil.tasks", "reshil_envs", "reshil.config") or
+                    module.startswith(("reshil.tasks.", "reshil_envs.", "reshil.config."))
+                    for module in imported):
+            found.append(f"{name} imports the task adapter, the tasks or reshil.config")
     return found
 
 
@@ -75,6 +77,7 @@ def test_imports_run_one_way():
     ("reshil/loss.py", "from reshil import tasks\n"),
     ("reshil/buffers.py", "import reshil_envs\n"),
     ("reshil/tasks.py", "from reshil import networks\n"),
+    ("reshil/shaping.py", "from reshil.config import TrainConfig\n"),
 ])
 def test_the_import_check_fails_on_an_import_the_wrong_way(tmp_path, planted):
     file, line = planted
@@ -98,9 +101,10 @@ def test_envs_imports_only_the_simulator_stack():
         assert _imports(path) <= allowed, f"{path.name} imports {_imports(path) - allowed}"
 
 
-def test_only_the_adapter_and_its_tools_import_the_tasks():
+def test_only_the_adapter_its_tools_and_the_config_import_the_tasks():
+    # config.py: TrainConfig's sim_operator section is the simulated operator's settings
     for path in sorted((ROOT / "reshil").rglob("*.py")):
-        if path.name in ("tasks.py", "task_tools.py"):
+        if path.name in ("tasks.py", "task_tools.py", "config.py"):
             continue
         assert "reshil_envs" not in _imports(path), f"{path} imports reshil_envs"
 

@@ -1,6 +1,6 @@
-"""The async learner (``learner_mode=async``): an actor process collects while the learner
-updates. No transition is lost, the updates are the sync mode's, the actor's pacing is
-reported, and an actor that fails says why."""
+"""The async learner (``collection.learner_mode=async``): an actor process collects while the
+learner updates. No transition is lost, the updates are the sync mode's, the actor's pacing
+is reported, and an actor that fails says why."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import torch
 
 from reshil import keys, recipes, train
 from reshil.actor import ActorFinished, ActorProcess
-from reshil.config import TrainConfig
+from reshil.config import CollectionConfig, TrainConfig
 
 
 def _run(tiny, tmp_path, *overrides):
@@ -23,7 +23,7 @@ def _run(tiny, tmp_path, *overrides):
 
 
 def test_every_transition_the_actor_stepped_reaches_the_buffers(tiny, tmp_path):
-    setup, rows, report = _run(tiny, tmp_path, "learner_mode=async")
+    setup, rows, report = _run(tiny, tmp_path, "collection.learner_mode=async")
     assert report["produced"] == report["received"] == 60
     assert len(setup.buffers.online) == 60  # the shaping's held rows flushed at the end
     # the demo buffer grew by exactly the human transitions among them
@@ -43,8 +43,9 @@ def _demo_rows_at_start(tiny) -> int:
 
 
 def test_a_realtime_actor_reports_its_pacing(tiny, tmp_path):
-    _, rows, report = _run(tiny, tmp_path, "learner_mode=async", "realtime=on",
-                           "budget_transitions_override=20", f"eval_every_minutes={20 / 420}")
+    _, rows, report = _run(tiny, tmp_path, "collection.learner_mode=async",
+                           "collection.realtime=on",
+                           "budget_transitions_override=20", f"evaluation.every_minutes={20 / 420}")
     assert report["produced"] == 20
     assert report["pacing"]["steps"] == 20 and report["pacing"]["median_s"] > 0
 
@@ -67,13 +68,13 @@ def test_a_person_in_the_loop_means_async_and_realtime_and_never_sync():
     assert TrainConfig(operator="keyboard").is_async()
     assert TrainConfig(operator="spacemouse").is_realtime()
     assert not TrainConfig().is_async() and not TrainConfig().is_realtime()
-    assert TrainConfig(learner_mode="async").is_async()
-    with pytest.raises(ValueError, match="learner_mode=sync would freeze the robot"):
-        TrainConfig(operator="keyboard", learner_mode="sync")
+    assert TrainConfig(collection=CollectionConfig(learner_mode="async")).is_async()
+    with pytest.raises(ValueError, match="collection.learner_mode=sync would freeze the robot"):
+        TrainConfig.from_overrides(["operator=keyboard", "collection.learner_mode=sync"])
 
 
 def test_published_weights_reach_the_actor_between_batches(tiny):
-    config = TrainConfig.from_overrides([*tiny, "exploration_noise=0"])
+    config = TrainConfig.from_overrides([*tiny, "collection.exploration_noise=0"])
     setup = recipes.resolve("res_hil")[0].build(config, progress=False)
     actor = ActorProcess(setup.make_env, setup.policy, frames_per_batch=5, total_frames=40,
                          seed=0)

@@ -1,4 +1,4 @@
-"""The batched evaluation (``eval_batch`` sub-envs side by side) gives what the sequential
+"""The batched evaluation (``evaluation.batch`` sub-envs side by side) gives what the sequential
 one gives, episode for episode."""
 
 from __future__ import annotations
@@ -44,7 +44,8 @@ def _setup(tiny, batch: int) -> train.Setup:
     # hil_serl has a zero base (stateless, no matrix products), so with the homing actor
     # every executed action is computed the same way in both evaluations.
     module, defaults = recipes.resolve("hil_serl")
-    config = TrainConfig.from_overrides([*tiny, "eval_episodes=5", f"eval_batch={batch}"],
+    config = TrainConfig.from_overrides([*tiny, "evaluation.episodes=5",
+                                         f"evaluation.batch={batch}"],
                                         defaults)
     setup = module.build(config, progress=False)
     setup.actor = _homing_actor()

@@ -94,10 +94,10 @@ def test_help(capsys, command):
 
 
 @pytest.mark.parametrize("recipe,expected", [
-    ("hil_serl", ["batch_size=256", "lambda_bc=0.0", "gamma=0.97"]),
-    ("res_hil", ["batch_size=64", "lambda_bc=0.4"]),
-    ("res_hil_no_bc", ["batch_size=64", "lambda_bc=0.0"]),
-    (None, ["batch_size=64", "lambda_bc=0.4"]),
+    ("hil_serl", ["replay.batch_size=256", "td3.lambda_bc=0.0", "learner.gamma=0.97"]),
+    ("res_hil", ["replay.batch_size=64", "td3.lambda_bc=0.4"]),
+    ("res_hil_no_bc", ["replay.batch_size=64", "td3.lambda_bc=0.0"]),
+    (None, ["replay.batch_size=64", "td3.lambda_bc=0.4"]),
 ])
 def test_train_help_shows_the_recipes_own_values(capsys, recipe, expected):
     with pytest.raises(SystemExit):
@@ -113,12 +113,30 @@ def test_print_config_shows_the_resolved_config_and_runs_nothing(capsys, tmp_pat
     import json
 
     cache = tmp_path / "cache"
-    code = cli.main(["train", "hil_serl", "seed=3", f"base_cache={cache}", "--print-config",
+    code = cli.main(["train", "hil_serl", "seed=3", f"base.cache={cache}", "--print-config",
                      "--out", str(tmp_path / "run")])
     assert code == 0
     shown = json.loads(capsys.readouterr().out)
     assert shown["recipe"] == "hil_serl" and shown["run_dir"] == str(tmp_path / "run")
-    assert (shown["config"]["seed"], shown["config"]["batch_size"]) == (3, 256)
+    assert (shown["config"]["seed"], shown["config"]["replay"]["batch_size"]) == (3, 256)
     assert not cache.exists() and not (tmp_path / "run").exists()  # no demos, no folder
     with pytest.raises(SystemExit):  # a bad value is still refused
         cli.main(["train", "hil_serl", "seed=-1", "--print-config"])
+
+
+@pytest.mark.parametrize("argv", [["train", "res_hil", "seed=2", "--print-config"],
+                                  ["train", "hil_serl", "--help"]])
+def test_print_config_and_train_help_import_no_torch(argv):
+    """They read the recipe's values only: torch, TorchRL and tensordict (seconds of imports)
+    stay unloaded, in a fresh process."""
+    import subprocess
+    import sys
+
+    script = ("import sys\nfrom reshil import cli\ntry:\n    cli.main(%r)\nexcept SystemExit:\n"
+              "    pass\nheavy = sorted(m for m in ('torch', 'torchrl', 'tensordict') "
+              "if m in sys.modules)\nprint('heavy:', heavy, file=sys.stderr)\n" % argv)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "heavy: []" in done.stderr, done.stderr[-500:]
+    assert "recipe" in done.stdout or "sim_operator." in done.stdout

@@ -63,7 +63,7 @@ def _assert_refused(code, err, *, name: str | None = None) -> None:
 @pytest.fixture(scope="module")
 def dataset(tiny):
     """The two demonstrations the ``tiny`` run's base was pretrained on."""
-    cache = pathlib.Path(next(i for i in tiny if i.startswith("base_cache=")).split("=", 1)[1])
+    cache = pathlib.Path(next(i for i in tiny if i.startswith("base.cache=")).split("=", 1)[1])
     return cache / "peg_in_hole_easy" / "2demos-seed0" / "demos"
 
 
@@ -108,18 +108,18 @@ def test_no_loader_runs_a_pickle_payload(reseal, dataset, finished_run, tiny, tm
     # A demonstration dataset with a payload leaf.
     bad_demos = _copy(dataset, tmp_path, "demos")
     _plant_pickle(bad_demos / "data", marker, reseal=reseal)
-    base = next(item for item in tiny if item.startswith("base_checkpoint="))
+    base = next(item for item in tiny if item.startswith("base.checkpoint="))
     cases += [["demos", "info", bad_demos],
               ["pretrain", "--task", "peg_in_hole_easy", "--demos", bad_demos,
                "--out", tmp_path / "act.pt"],
-              ["train", "res_hil", *tiny, f"demos={bad_demos}", "--out", tmp_path / "r1"]]
+              ["train", "res_hil", *tiny, f"base.demos={bad_demos}", "--out", tmp_path / "r1"]]
     # A base cache whose cell holds the payload dataset (and no base yet).
     cache = tmp_path / "cache"
     cell = cache / "peg_in_hole_easy" / "2demos-seed0"
     cell.mkdir(parents=True)
     shutil.copytree(bad_demos, cell / "demos")
-    no_base = [item for item in tiny if not item.startswith(("base_checkpoint=", "base_cache="))]
-    cases.append(["train", "res_hil", *no_base, f"base_cache={cache}", "--out", tmp_path / "r2"])
+    no_base = [item for item in tiny if not item.startswith(("base.checkpoint=", "base.cache="))]
+    cases.append(["train", "res_hil", *no_base, f"base.cache={cache}", "--out", tmp_path / "r2"])
     # A run folder whose online buffer, the buffers' transform state (the rows held back
     # for shaping) or config hold the payload.
     for part in ("online", "demo"):
@@ -138,7 +138,7 @@ def test_no_loader_runs_a_pickle_payload(reseal, dataset, finished_run, tiny, tm
     cases.append(["train", "--resume", run])
     run = _copy(finished_run, tmp_path, "run-config")
     saved = json.loads((run / "config.json").read_text())
-    saved["config"]["demos"] = str(bad_demos)
+    saved["config"]["base"]["demos"] = str(bad_demos)
     (run / "config.json").write_text(json.dumps(saved))
     shutil.rmtree(run / "checkpoints")  # resumed from the start: it reads its demos
     cases.append(["train", "--resume", run])
@@ -155,7 +155,7 @@ def test_no_loader_runs_a_pickle_payload(reseal, dataset, finished_run, tiny, tm
                      else ["train", "--resume", run])
     act = tmp_path / "payload-act.pt"
     torch.save({"format": "reshil-act-1", "payload": Payload(marker)}, act)
-    cases += [["train", "res_hil", *[i for i in tiny if i != base], f"base_checkpoint={act}",
+    cases += [["train", "res_hil", *[i for i in tiny if i != base], f"base.checkpoint={act}",
                "--out", tmp_path / "r3"],
               ["eval", "--task", "peg_in_hole_easy", "--policy", f"base:{act}", "--quiet"]]
 
@@ -186,7 +186,7 @@ def _truncate(path: pathlib.Path) -> None:
 
 def test_every_kind_of_file_we_write_is_refused_truncated(dataset, finished_run, tiny,
                                                           tmp_path, capsys):
-    base = pathlib.Path(next(i for i in tiny if i.startswith("base_checkpoint=")).split("=", 1)[1])
+    base = pathlib.Path(next(i for i in tiny if i.startswith("base.checkpoint=")).split("=", 1)[1])
     checks = []  # (file to truncate, command that reads it)
 
     def run_copy(name):
@@ -287,8 +287,8 @@ def test_overwrite_removes_a_run_only_once_the_new_one_can_start(finished_run, t
                                                                  capsys):
     run = _copy(finished_run, tmp_path, "run")
     before = sorted(str(p.relative_to(run)) for p in run.rglob("*"))
-    others = [item for item in tiny if not item.startswith("base_checkpoint=")]
-    code, err = _run_cli(["train", "res_hil", *others, "base_checkpoint=/nonexistent/act.pt",
+    others = [item for item in tiny if not item.startswith("base.checkpoint=")]
+    code, err = _run_cli(["train", "res_hil", *others, "base.checkpoint=/nonexistent/act.pt",
                           "--out", run, "--overwrite"], capsys)
     _assert_refused(code, err, name="/nonexistent/act.pt")
     assert sorted(str(p.relative_to(run)) for p in run.rglob("*")) == before
@@ -368,12 +368,18 @@ def _bad_invocations(rng: random.Random, paths: dict) -> list[list[str]]:
     floats = ["nan", "inf", "-inf", "-1", "abc", "", "1e400"]
     tasks_bad = ["peg", "PEG_IN_HOLE_EASY", "", "x" * 300, "../etc", "peg_in_hole_easy "]
     keys_bad = ["lambda_cb", "utd", "seeds", "lr", "budget", "Task", "x" * 100]
-    float_keys = ["utd_ratio", "exploration_noise", "lambda_res", "lambda_bc", "lambda_int",
-                  "policy_noise", "noise_clip", "target_entropy_per_dim", "budget_minutes",
-                  "gamma", "tau", "actor_lr", "demo_fraction", "residual_scale"]
-    int_keys = ["seed", "batch_size", "buffer_capacity", "n_demos", "threads",
-                "eval_episodes", "eval_batch", "policy_delay", "frames_per_batch", "n_step"]
-    choice_keys = ["operator", "logger", "learner_mode", "realtime", "device"]
+    float_keys = ["learner.utd_ratio", "collection.exploration_noise", "td3.lambda_res",
+                  "td3.lambda_bc", "shaping.lambda_int", "td3.policy_noise", "td3.noise_clip",
+                  "sac.target_entropy_per_dim", "budget_minutes", "learner.gamma",
+                  "learner.tau", "learner.actor_lr", "replay.demo_fraction",
+                  "networks.residual_scale", "act.lr", "act.dropout",
+                  "sim_operator.angle_tol_deg"]
+    int_keys = ["seed", "replay.batch_size", "replay.capacity", "base.n_demos", "threads",
+                "evaluation.episodes", "evaluation.batch", "learner.policy_delay",
+                "collection.frames_per_batch", "replay.n_step", "act.chunk_size",
+                "sim_operator.stall_steps"]
+    choice_keys = ["operator", "logger", "collection.learner_mode", "collection.realtime",
+                   "device"]
     bad_paths = [paths["missing"], paths["under_file"], paths["long"], paths["a_file"],
                  paths["empty_dir"], paths["bad_meta_list"], paths["bad_meta_keys"],
                  paths["no_action"], paths["zero_ckpt"], paths["half_ckpt"], paths["not_ckpt"],
@@ -428,20 +434,23 @@ def _bad_invocations(rng: random.Random, paths: dict) -> list[list[str]]:
         lambda: ["train", "res_hil", f"{rng.choice(int_keys)}={rng.choice(['-1', 'abc', '1.5'])}"],
         lambda: ["train", "res_hil", f"{rng.choice(int_keys[1:])}=0"],
         lambda: ["train", "res_hil", f"{rng.choice(choice_keys)}={rng.choice(['x', '', 'gpu9'])}"],
-        lambda: ["train", "res_hil", rng.choice(["seed", "=1", "seed:1", "hidden_sizes=a,b",
-                                                 "hidden_sizes=", "hidden_sizes=0",
-                                                 "hidden_sizes=99999", "batch_size=63",
-                                                 "buffer_capacity=10000000000000",
-                                                 "operator=keyboard learner_mode=sync"])],
+        lambda: ["train", "res_hil", rng.choice(["seed", "=1", "seed:1",
+                                                 "networks.hidden_sizes=a,b",
+                                                 "networks.hidden_sizes=",
+                                                 "networks.hidden_sizes=0",
+                                                 "networks.hidden_sizes=99999",
+                                                 "replay.batch_size=63",
+                                                 "replay.capacity=10000000000000",
+                                                 "operator=keyboard collection.learner_mode=sync"])],
         lambda: ["train", "res_hil", f"task={rng.choice(tasks_bad)}", "--out",
                  str(paths["missing"] / "run")],
         lambda: ["train", "res_hil", "--out", str(rng.choice(
             [paths["under_file"], paths["a_file"], paths["non_run_dir"]])), rng.choice(
                 ["", "--overwrite"])],
-        lambda: ["train", "res_hil", f"base_checkpoint={any_path()}", "--out",
+        lambda: ["train", "res_hil", f"base.checkpoint={any_path()}", "--out",
                  str(paths["missing"] / "run2"), "--overwrite"],
-        lambda: ["train", "res_hil", f"demos={any_path()}",
-                 f"base_checkpoint={paths['good_ckpt']}", "--out", str(paths["missing"] / "r")],
+        lambda: ["train", "res_hil", f"base.demos={any_path()}",
+                 f"base.checkpoint={paths['good_ckpt']}", "--out", str(paths["missing"] / "r")],
         lambda: ["train", "--resume", any_path()],
         lambda: ["train", "--resume", str(paths["good_run"]), rng.choice(
             ["res_hil", "seed=1", "--overwrite", "--out=x"])],
@@ -458,7 +467,7 @@ def _bad_invocations(rng: random.Random, paths: dict) -> list[list[str]]:
 @pytest.fixture(scope="module")
 def fuzz_paths(dataset, finished_run, tiny, tmp_path_factory):
     root = tmp_path_factory.mktemp("fuzz")
-    base = pathlib.Path(next(i for i in tiny if i.startswith("base_checkpoint=")).split("=", 1)[1])
+    base = pathlib.Path(next(i for i in tiny if i.startswith("base.checkpoint=")).split("=", 1)[1])
     a_file = root / "a_file"
     a_file.write_text("not a folder")
     (root / "empty_dir").mkdir()

@@ -81,12 +81,12 @@ def test_resuming_a_grid_runs_only_what_is_missing(tmp_path, monkeypatch):
     runs = [paper_tables.Run(easy, "res_hil", seed) for seed in (0, 1, 2)]
     assert [paper_tables.status(r.folder(tmp_path)) for r in runs] == \
         ["done", "partial", "missing"]
-    paper_tables.run_grid(runs, tmp_path, ["eval_episodes=2"], workers=2, progress=False)
+    paper_tables.run_grid(runs, tmp_path, ["evaluation.episodes=2"], workers=2, progress=False)
     assert len(calls) == 2
     resumed = next(argv for argv in calls if "--resume" in argv)
     assert resumed[resumed.index("--resume") + 1] == str(partial)
     fresh = next(argv for argv in calls if "--resume" not in argv)
-    assert "seed=2" in fresh and "eval_episodes=2" in fresh
+    assert "seed=2" in fresh and "evaluation.episodes=2" in fresh
 
 
 def _two_act_runs(tiny_overrides, tmp_path, **kwargs):  # noqa: F811

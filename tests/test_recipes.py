@@ -44,16 +44,16 @@ def test_act_evaluates_the_frozen_base_on_the_schedule(tiny, tmp_path, capsys): 
 
 def test_act_100_is_act_with_100_demos():
     module, values = recipes.resolve("act_100")
-    assert module is recipes.resolve("act")[0] and values["n_demos"] == 100
+    assert module is recipes.resolve("act")[0] and values["base.n_demos"] == 100
 
 
 def test_resfit_trains_a_residual_with_n_step_returns_and_no_operator(
         tiny, tmp_path, capsys):  # noqa: F811
     run_dir, rows, _ = _run(capsys, tmp_path, "resfit",
-                            [*tiny, "critic_warmup_updates=0"])
+                            [*tiny, "learner.critic_warmup_updates=0"])
     config = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text())["config"])
-    assert (config.n_step, config.operator, config.lambda_bc, config.lambda_res) == \
-        (3, "none", 0.0, 0.0)
+    assert (config.replay.n_step, config.operator, config.td3.lambda_bc,
+            config.td3.lambda_res) == (3, "none", 0.0, 0.0)
     assert float(rows[-1]["intervention_ratio"]) == 0.0
     # a pure TD3 objective: the actor loss is its RL term alone (no BC, no penalty)
     assert float(rows[-1]["loss_actor"]) == pytest.approx(float(rows[-1]["loss_actor_rl"]))
@@ -112,7 +112,7 @@ def test_sac_target_backs_the_entropy_up_only_when_asked(backup):
 OWN_RECIPE = """\"\"\"A recipe of one's own: Res-HIL's wiring with other values.\"\"\"
 from reshil_recipes.res_hil import build
 
-DEFAULTS = {"lambda_bc": 0.1, "exploration_noise": 0.02}
+DEFAULTS = {"td3.lambda_bc": 0.1, "collection.exploration_noise": 0.02}
 """
 
 
@@ -124,10 +124,10 @@ def test_a_recipe_outside_the_package_trains_by_module_path(tiny, tmp_path, caps
     (package / "my_recipe.py").write_text(OWN_RECIPE)
     monkeypatch.syspath_prepend(str(tmp_path))
     module, values = recipes.resolve("my_pkg.my_recipe")
-    assert values == {"lambda_bc": 0.1, "exploration_noise": 0.02}
+    assert values == {"td3.lambda_bc": 0.1, "collection.exploration_noise": 0.02}
     run_dir, rows, _ = _run(capsys, tmp_path, "my_pkg.my_recipe", tiny)
     saved = json.loads((run_dir / "config.json").read_text())
-    assert saved["recipe"] == "my_pkg.my_recipe" and saved["config"]["lambda_bc"] == 0.1
+    assert saved["recipe"] == "my_pkg.my_recipe" and saved["config"]["td3"]["lambda_bc"] == 0.1
     assert int(rows[-1]["transitions"]) == 60
     code = cli.main(["eval", "--task", "peg_in_hole_easy", "--policy", f"run:{run_dir}",
                      "--episodes", "2", "--seed", "0", "--json", "--quiet"])
@@ -176,3 +176,29 @@ def test_a_recipe_on_another_env_trains_and_evaluates_through_the_cli(tmp_path, 
     assert summary["task"] == "Pendulum-v1" and summary["success_rate"] is None
     # the same evaluation as the run's last row: the same configurations, the same actor
     assert summary["mean_abs_residual"] == float(rows[-1]["mean_abs_residual"]) > 0
+
+
+def test_a_cached_base_made_with_other_act_settings_is_refused_by_name(tiny, tmp_path):
+    import dataclasses
+    import shutil
+
+    from reshil_recipes import common
+
+    from conftest import TINY_ACT
+
+    made = next(item for item in tiny if item.startswith("base.checkpoint=")).split("=", 1)[1]
+    cell = common.cache_cell(tmp_path, "peg_in_hole_easy", 2, TINY_ACT.seed)
+    cell.mkdir(parents=True)
+    shutil.copy(made, cell / "act.pt")
+    # the settings it was made with find it ...
+    assert common.base_checkpoint("peg_in_hole_easy", 2, tmp_path, TINY_ACT,
+                                  progress=False) == cell / "act.pt"
+    # ... others are refused, naming each setting that differs, before anything is made
+    other = dataclasses.replace(TINY_ACT, chunk_size=8, kl_weight=1.0)
+    with pytest.raises(ValueError, match=r"pretrained with act.chunk_size=4 \(asked: 8\), "
+                                         r"act.kl_weight=10.0 \(asked: 1.0\)"):
+        common.base_checkpoint("peg_in_hole_easy", 2, tmp_path, other, progress=False)
+    # and act.* settings with a given checkpoint are a contradiction
+    config = TrainConfig.from_overrides([*tiny, "act.chunk_size=8"])
+    with pytest.raises(ValueError, match="act.* settings make a base policy"):
+        common.resolve_base(config, progress=False)

@@ -71,8 +71,8 @@ def test_a_tiny_run_writes_the_run_folder(tiny, tmp_path, capsys):
     assert min(phases) >= 0 and timing["evaluate_s"] > 0 and timing["update_s"] > 0
     assert sum(phases) + timing["other_s"] == pytest.approx(timing["wall_s"], abs=0.5)
 
-    # The numpy evaluation path of `reshil eval` reproduces the loop's last evaluation: the
-    # same fixed configurations, the same base + residual.
+    # `reshil eval --task T --policy run:DIR` is the loop's own evaluation of the final
+    # policy: the same fixed configurations, the same base + residual, the same numbers.
     code = cli.main(["eval", "--task", "peg_in_hole_easy", "--policy", f"run:{run_dir}",
                      "--episodes", "2", "--seed", "0", "--json", "--quiet"])
     assert code == 0
@@ -97,7 +97,7 @@ def test_bad_keys_and_recipes_are_clear_cli_errors(capsys):
         _train(capsys, "res_hil", "lambda_cb=0")
     assert stop.value.code == 2
     err = capsys.readouterr().err
-    assert "unknown config key 'lambda_cb'; did you mean lambda_bc" in err
+    assert "unknown config key 'lambda_cb'; did you mean shaping.lambda_int, td3.lambda_bc" in err
     with pytest.raises(SystemExit):
         _train(capsys, "res_hill")
     err = capsys.readouterr().err
@@ -109,8 +109,9 @@ def test_help_lists_recipes_and_keys(capsys):
     with pytest.raises(SystemExit):
         cli.main(["train", "--help"])
     out = capsys.readouterr().out
-    assert "naive_res_hil" in out and "zero_init=False lambda_int=0.0 lambda_bc=0.0" in out
-    assert "lambda_bc=0.4" in out and "exploration_noise=0.05" in out
+    assert "naive_res_hil" in out and \
+        "networks.zero_init=False shaping.lambda_int=0.0 td3.lambda_bc=0.0" in out
+    assert "td3.lambda_bc=0.4" in out and "collection.exploration_noise=0.05" in out
 
 
 def _without_wall_clock(rows):
@@ -177,15 +178,15 @@ def test_a_run_stopped_before_its_first_checkpoint_resumes_from_the_start(
 
 def test_a_run_folder_resumes_from_any_working_directory(tiny, tmp_path, capsys,
                                                          monkeypatch):
-    relative = [item for item in tiny if not item.startswith("base_cache=")]
+    relative = [item for item in tiny if not item.startswith("base.cache=")]
     monkeypatch.chdir(tmp_path)
-    cache = pathlib.Path(next(i for i in tiny if i.startswith("base_cache=")).split("=", 1)[1])
+    cache = pathlib.Path(next(i for i in tiny if i.startswith("base.cache=")).split("=", 1)[1])
     (tmp_path / "cache").symlink_to(cache)
-    code, out = _train(capsys, "res_hil", *relative, "base_cache=cache",
+    code, out = _train(capsys, "res_hil", *relative, "base.cache=cache",
                        "budget_transitions_override=30", "--out", "run")
     assert code == 0, out.err
     saved = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
-    assert pathlib.Path(saved["base_cache"]).is_absolute()
+    assert pathlib.Path(saved["base"]["cache"]).is_absolute()
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
@@ -243,8 +244,8 @@ def test_updates_reach_the_collection_policy(tiny):
     setup.buffers.online.extend(setup.buffers.demo.sample(32))  # stored rows, online
     output_layer = setup.actor.module.mlp[-1]
     assert output_layer.weight.abs().max() == 0  # zero init
-    for _ in range(config.policy_delay):
-        setup.learner.update(setup.buffers.sample(config.batch_size))
+    for _ in range(config.learner.policy_delay):
+        setup.learner.update(setup.buffers.sample(config.replay.batch_size))
     assert output_layer.weight.abs().max() > 0  # the actor the collector runs has moved
     policy_actor = setup.policy.module[0].module.mlp[-1]
     assert policy_actor is output_layer
@@ -265,18 +266,18 @@ def test_your_own_demos_fill_the_demo_buffer_and_need_their_base(tiny, tmp_path)
     own = tmp_path / "own"
     demos.collect("peg_in_hole_easy", episodes=1, seed=5, out=own)
     data, _ = demos.load_dataset(own)
-    config = TrainConfig.from_overrides([*tiny, f"demos={own}"])
+    config = TrainConfig.from_overrides([*tiny, f"base.demos={own}"])
     setup = recipes.resolve("res_hil")[0].build(config, progress=False)
     assert len(setup.buffers.demo) == data.shape[0]
-    no_base = [item for item in tiny if not item.startswith("base_checkpoint=")]
+    no_base = [item for item in tiny if not item.startswith("base.checkpoint=")]
     with pytest.raises(ValueError, match="needs the base policy trained on them"):
         recipes.resolve("res_hil")[0].build(
-            TrainConfig.from_overrides([*no_base, f"demos={own}"]), progress=False)
+            TrainConfig.from_overrides([*no_base, f"base.demos={own}"]), progress=False)
     other = tmp_path / "hard"
     demos.collect("peg_in_hole_hard", episodes=1, seed=0, out=other)
     with pytest.raises(ValueError, match="holds peg_in_hole_hard demonstrations"):
         recipes.resolve("res_hil")[0].build(
-            TrainConfig.from_overrides([*tiny, f"demos={other}"]), progress=False)
+            TrainConfig.from_overrides([*tiny, f"base.demos={other}"]), progress=False)
 
 
 @pytest.mark.parametrize("task", ["vent_insertion", "cable_3cam"])
@@ -286,10 +287,10 @@ def test_the_other_tasks_train_end_to_end(task, tiny, tmp_path, capsys):
     data, metadata = demos.load_dataset(dataset)
     checkpoint = base_policy.save_checkpoint(tmp_path / "act.pt",
                                              base_policy.pretrain(data, metadata, TINY_ACT))
-    overrides = [item for item in tiny if not item.startswith("base_checkpoint=")]
+    overrides = [item for item in tiny if not item.startswith("base.checkpoint=")]
     run_dir = tmp_path / "run"
     code, out = _train(capsys, "res_hil", *overrides, f"task={task}",
-                       f"base_checkpoint={checkpoint}", "--out", str(run_dir))
+                       f"base.checkpoint={checkpoint}", "--out", str(run_dir))
     assert code == 0, out.err
     rows = _metrics(run_dir)
     assert [int(r["transitions"]) for r in rows] == [0, 30, 60]
@@ -342,7 +343,7 @@ def test_resume_takes_only_a_budget_and_not_a_smaller_one(tiny, tmp_path, capsys
     run = tmp_path / "run"
     assert _train(capsys, "res_hil", *tiny, "--out", str(run))[0] == 0
     for argv, message in [
-            (["lambda_bc=0"], "takes only a new budget"),
+            (["td3.lambda_bc=0"], "takes only a new budget"),
             (["budget_minutes=30"], "budget_transitions_override > 0, that key sets it"),
             (["budget_transitions_override=30"], "has collected 60 transitions already")]:
         with pytest.raises(SystemExit):
