@@ -81,10 +81,10 @@ class OperatorSettings:
         0.003, "vent: edge A this close to the panel's underside is being pushed through")
 
     def __post_init__(self) -> None:
-        for field in dataclasses.fields(self):
+        for field in dataclasses.fields(self):  # distances, forces, angles, counts, gains
             for value in np.atleast_1d(getattr(self, field.name)):
-                if not np.isfinite(value):
-                    raise ValueError(f"{field.name} must be finite, got "
+                if not np.isfinite(value) or value < 0:
+                    raise ValueError(f"{field.name} must be finite and >= 0, got "
                                      f"{getattr(self, field.name)!r}")
         low, high = self.reaction_delay_steps
         if not 0 <= low <= high:

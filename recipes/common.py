@@ -4,7 +4,6 @@ demonstrations in the stored layout."""
 from __future__ import annotations
 
 import dataclasses
-import os
 import pathlib
 
 import torch
@@ -42,11 +41,12 @@ def demonstrations(task: str, n_demos: int, seed: int, cache: str | pathlib.Path
 
 
 def base_checkpoint(task: str, n_demos: int, cache: str | pathlib.Path, act: ACTConfig, *,
-                    progress: bool = True,
-                    threads_for_pretraining: int = os.cpu_count() or 1) -> pathlib.Path:
+                    threads: int = 1, progress: bool = True) -> pathlib.Path:
     """An ACT base policy pretrained with ``act`` (its seed picks the cell and the
-    demonstrations) on ``demonstrations(...)``, once, and cached. A cached base made with
-    other settings is refused: its cell is keyed by task, demonstrations and seed only."""
+    demonstrations) on ``threads`` torch threads on ``demonstrations(...)``, once, and
+    cached. A cached base made with other settings, or another thread count (the weights
+    depend on it: matmul rounding), is refused: its cell is keyed by task, demonstrations
+    and seed only."""
     cell = cache_cell(cache, task, n_demos, act.seed)
     path = cell / "act.pt"
     if path.is_file():
@@ -54,21 +54,23 @@ def base_checkpoint(task: str, n_demos: int, cache: str | pathlib.Path, act: ACT
         wanted = dataclasses.asdict(act)
         differ = [f"act.{name}={made['config'].get(name)!r} (asked: {value!r})"
                   for name, value in wanted.items() if made["config"].get(name) != value]
+        if made.get("torch_threads") != threads:
+            differ.append(f"base.pretrain_threads={made.get('torch_threads')!r} (asked: "
+                          f"{threads!r})")
         if differ:
             raise ValueError(f"{path} was pretrained with {', '.join(differ)}; use another "
                              "base.cache, or the settings it was made with")
         return path
     data, metadata = demos.load_dataset(demonstrations(task, n_demos, act.seed, cache,
                                                        progress=progress))
-    config = act
     bar = _bar(act.iterations, f"pretrain ACT on {n_demos} demos", "it", progress)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(threads_for_pretraining)  # nothing else runs yet: every core
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
     try:
-        checkpoint = base_policy.pretrain(data, metadata, config,
+        checkpoint = base_policy.pretrain(data, metadata, act,
                                           progress=lambda iteration, loss: bar.update(1))
     finally:
-        torch.set_num_threads(threads)
+        torch.set_num_threads(before)
         bar.close()
     return base_policy.save_checkpoint(path, checkpoint)
 
@@ -105,7 +107,8 @@ def resolve_base(config: TrainConfig, *, progress: bool = True
     if config.base.checkpoint:
         return pathlib.Path(config.base.checkpoint), dataset
     return base_checkpoint(config.task, config.base.n_demos, config.base.cache,
-                           config.pretraining(), progress=progress), dataset
+                           config.pretraining(), threads=config.base.pretrain_threads,
+                           progress=progress), dataset
 
 
 def demo_transitions(dataset: pathlib.Path, base: TensorDictBase) -> TensorDictBase:

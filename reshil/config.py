@@ -360,4 +360,6 @@ def _coerce(name: str, hint: Any, value: Any) -> Any:
 
 
 if __name__ == "__main__":
-    print(reference_markdown(), end="")
+    from reshil import config  # the module by its name: its classes' names then read so
+
+    print(config.reference_markdown(), end="")

@@ -87,6 +87,11 @@ class BaseConfig:
         "ACT pretraining iterations per demonstration when one is made: the same number of "
         "passes over 20 or 100 demos (~170 epochs of batch-64 rows; a fixed 2000 left "
         "ACT-100 under-trained, docs/results.md)", "positive")
+    pretrain_threads: int = field(
+        1, "torch threads for pretraining a made base. The weights depend on it (matmul "
+           "rounding): a cached base made with another count is refused. One thread keeps "
+           "pretraining at its pace when other processes share the cores "
+           "(benchmarks/pretrain_load.py)", "positive")
 
     def __post_init__(self) -> None:
         check_fields(self)

@@ -370,7 +370,7 @@ def _bad_invocations(rng: random.Random, paths: dict) -> list[list[str]]:
     keys_bad = ["lambda_cb", "utd", "seeds", "lr", "budget", "Task", "x" * 100]
     float_keys = ["learner.utd_ratio", "collection.exploration_noise", "td3.lambda_res",
                   "td3.lambda_bc", "shaping.lambda_int", "td3.policy_noise", "td3.noise_clip",
-                  "sac.target_entropy_per_dim", "budget_minutes", "learner.gamma",
+                  "budget_minutes", "learner.gamma",
                   "learner.tau", "learner.actor_lr", "replay.demo_fraction",
                   "networks.residual_scale", "act.lr", "act.dropout",
                   "sim_operator.angle_tol_deg"]
@@ -509,7 +509,20 @@ def fuzz_paths(dataset, finished_run, tiny, tmp_path_factory):
     return paths
 
 
-def test_fuzzed_command_lines_fail_cleanly_in_process(fuzz_paths, capsys):
+class _Accepted(BaseException):
+    """Raised where a run would start for real: the CLI's error handling cannot swallow it."""
+
+
+def test_fuzzed_command_lines_fail_cleanly_in_process(fuzz_paths, capsys, tmp_path,
+                                                      monkeypatch):
+    from reshil import base_policy, train
+
+    def accepted(*args, **kwargs):
+        raise _Accepted("a bad invocation was accepted: it pretrains or trains")
+
+    monkeypatch.setattr(base_policy, "pretrain", accepted)
+    monkeypatch.setattr(train, "Collection", accepted)  # the loop, once a run folder is read
+    monkeypatch.chdir(tmp_path)  # default run and cache folders would appear here
     rng = random.Random(20261217)
     invocations = _bad_invocations(rng, fuzz_paths)
     assert len(invocations) >= 500
@@ -521,16 +534,18 @@ def test_fuzzed_command_lines_fail_cleanly_in_process(fuzz_paths, capsys):
             pytest.fail(f"reshil {' '.join(argv)[:300]}: exit {code}, stderr:\n{err[-2000:]}")
     assert not fuzz_paths["missing"].exists()  # no bad invocation wrote anything
     assert (fuzz_paths["non_run_dir"] / "notes.txt").is_file()
+    assert list(tmp_path.iterdir()) == []
 
 
-def test_a_sample_of_fuzzed_command_lines_fails_cleanly_as_processes(fuzz_paths):
+def test_a_sample_of_fuzzed_command_lines_fails_cleanly_as_processes(fuzz_paths, tmp_path):
     rng = random.Random(7)
     sample = rng.sample(_bad_invocations(random.Random(20261217), fuzz_paths), 12)
     environment = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     for argv in sample:
         done = subprocess.run([sys.executable, "-m", "reshil.cli", *argv], capture_output=True,
-                              text=True, env=environment, timeout=300)
+                              text=True, env=environment, timeout=300, cwd=tmp_path)
         _assert_refused(done.returncode, done.stderr)
+    assert list(tmp_path.iterdir()) == []  # no default run or cache folder appeared
 
 
 def test_a_checkpoint_of_another_version_says_so(finished_run, tmp_path, capsys):

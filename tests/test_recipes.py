@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import pytest
@@ -190,15 +191,40 @@ def test_a_cached_base_made_with_other_act_settings_is_refused_by_name(tiny, tmp
     cell = common.cache_cell(tmp_path, "peg_in_hole_easy", 2, TINY_ACT.seed)
     cell.mkdir(parents=True)
     shutil.copy(made, cell / "act.pt")
-    # the settings it was made with find it ...
-    assert common.base_checkpoint("peg_in_hole_easy", 2, tmp_path, TINY_ACT,
+    threads = torch.load(made, weights_only=True)["torch_threads"]
+    # the settings and the thread count it was made with find it ...
+    assert common.base_checkpoint("peg_in_hole_easy", 2, tmp_path, TINY_ACT, threads=threads,
                                   progress=False) == cell / "act.pt"
     # ... others are refused, naming each setting that differs, before anything is made
     other = dataclasses.replace(TINY_ACT, chunk_size=8, kl_weight=1.0)
     with pytest.raises(ValueError, match=r"pretrained with act.chunk_size=4 \(asked: 8\), "
                                          r"act.kl_weight=10.0 \(asked: 1.0\)"):
-        common.base_checkpoint("peg_in_hole_easy", 2, tmp_path, other, progress=False)
+        common.base_checkpoint("peg_in_hole_easy", 2, tmp_path, other, threads=threads,
+                               progress=False)
+    with pytest.raises(ValueError, match=f"base.pretrain_threads={threads} \\(asked: "
+                                         f"{threads + 1}\\)"):
+        common.base_checkpoint("peg_in_hole_easy", 2, tmp_path, TINY_ACT,
+                               threads=threads + 1, progress=False)
     # and act.* settings with a given checkpoint are a contradiction
     config = TrainConfig.from_overrides([*tiny, "act.chunk_size=8"])
     with pytest.raises(ValueError, match="act.* settings make a base policy"):
         common.resolve_base(config, progress=False)
+
+
+def test_a_made_base_is_pretrained_as_configured_and_cached(tmp_path):
+    from reshil_recipes import common
+
+    from reshil import base_policy
+
+    config = TrainConfig.from_overrides([
+        f"base.cache={tmp_path}", "base.n_demos=1", "base.iterations_per_demo=3", "seed=5",
+        "act.hidden_dim=32", "act.nheads=4", "act.chunk_size=4", "base.pretrain_threads=1"])
+    threads = torch.get_num_threads()
+    path, dataset = common.resolve_base(config, progress=False)
+    assert torch.get_num_threads() == threads  # restored after pretraining
+    assert path == common.cache_cell(tmp_path, "peg_in_hole_easy", 1, 5) / "act.pt"
+    made = base_policy.load_checkpoint(path)
+    assert made["torch_threads"] == 1
+    assert made["config"] == dataclasses.asdict(config.pretraining())
+    assert made["config"]["iterations"] == 3 and made["config"]["seed"] == 5
+    assert common.resolve_base(config, progress=False) == (path, dataset)  # found again
