@@ -19,11 +19,11 @@ to evaluate) is a field here with the reason for its value.
     >>> TrainConfig.from_overrides(["td3.lamda_bc=0"])
     Traceback (most recent call last):
     ...
-    ValueError: unknown config key 'td3.lamda_bc'; did you mean td3.lambda_bc? (`reshil train RECIPE --help` lists every key)
+    ValueError: unknown config key 'td3.lamda_bc'; did you mean td3.lambda_bc, td3.lambda_res? (`reshil train RECIPE --help` lists every key)
     >>> TrainConfig.from_overrides(["lambda_bc=0"])
     Traceback (most recent call last):
     ...
-    ValueError: unknown config key 'lambda_bc'; did you mean td3.lambda_bc? (`reshil train RECIPE --help` lists every key)
+    ValueError: unknown config key 'lambda_bc'; did you mean td3.lambda_bc, td3.lambda_res, shaping.lambda_int? (`reshil train RECIPE --help` lists every key)
 """
 
 from __future__ import annotations
@@ -281,11 +281,13 @@ def check_keys(values: dict) -> None:
     valid = [name for name, _ in schema()]
     for name in values:
         if name not in valid:
-            close = difflib.get_close_matches(str(name), valid, n=3, cutoff=0.5)
-            # a section's key given without its section (or in another one)
-            close += [key for key in valid if key.rpartition(".")[2]
-                      == str(name).rpartition(".")[2] and key not in close]
-            hint = f"; did you mean {', '.join(sorted(close)[:3])}?" if close else ""
+            # first a section's key given without its section (or in another one), then
+            # the closest spellings
+            tail = str(name).rpartition(".")[2]
+            close = [key for key in valid if key.rpartition(".")[2] == tail]
+            close += [key for key in difflib.get_close_matches(str(name), valid, n=3,
+                                                               cutoff=0.5) if key not in close]
+            hint = f"; did you mean {', '.join(close[:3])}?" if close else ""
             raise ValueError(f"unknown config key {str(name)[:80]!r}{hint} (`reshil train "
                              "RECIPE --help` lists every key)")
 

@@ -72,7 +72,7 @@ def resolve(name: str) -> tuple[ModuleType, dict]:
     Example:
         >>> module, values = resolve("res_hil_no_bc")
         >>> module.__name__, values
-        ('reshil_recipes.res_hil', {'lambda_bc': 0.0})
+        ('reshil_recipes.res_hil', {'td3.lambda_bc': 0.0})
     """
     table = registered()
     if name in table:

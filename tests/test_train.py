@@ -97,7 +97,7 @@ def test_bad_keys_and_recipes_are_clear_cli_errors(capsys):
         _train(capsys, "res_hil", "lambda_cb=0")
     assert stop.value.code == 2
     err = capsys.readouterr().err
-    assert "unknown config key 'lambda_cb'; did you mean shaping.lambda_int, td3.lambda_bc" in err
+    assert "unknown config key 'lambda_cb'; did you mean td3.lambda_bc" in err
     with pytest.raises(SystemExit):
         _train(capsys, "res_hill")
     err = capsys.readouterr().err
