@@ -75,7 +75,9 @@ def main() -> None:
                         default=base_policy.ITERATIONS_PER_DEMO,
                         help="pretraining iterations per demonstration (default: %(default)s)")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation configurations")
-    parser.add_argument("--threads", type=int, default=2)
+    # 1: the cells are the ones `reshil train` makes and reuses (base.pretrain_threads=1),
+    # which refuses a cell pretrained on another thread count
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--demos", type=int, nargs="+", choices=(20, 100), default=[20, 100],
                         help="which rows: ACT-20, ACT-100 or both (default: both)")
     args = parser.parse_args()

@@ -541,8 +541,10 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
     pretrain_parser.add_argument("--hidden-dim", type=_positive, default=defaults.hidden_dim,
                                  help=f"transformer width (default: {defaults.hidden_dim})")
     pretrain_parser.add_argument("--seed", type=_seed, default=0)
-    pretrain_parser.add_argument("--threads", type=_threads, default=2,
-                                 help="torch threads (default: 2, the machine's cores)")
+    pretrain_parser.add_argument("--threads", type=_threads, default=1,
+                                 help="torch threads (default: 1, which keeps its pace when "
+                                      "other processes share the cores: "
+                                      "benchmarks/pretrain_load.py)")
     pretrain_parser.add_argument("--quiet", action="store_true", help="no progress bar")
     pretrain_parser.set_defaults(func=_cmd_pretrain)
     train_parser = commands.add_parser(
