@@ -267,9 +267,12 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
                "simulated_minutes": counters.transitions / TRANSITIONS_PER_MINUTE,
                "wall_s": round(counters.wall_s, 1), "updates": setup.learner.updates,
                "episodes": counters.episodes, **result,
-               "intervention_ratio": counters.human_transitions / max(counters.transitions, 1),
+               # none before any transition: no made-up 0 at the start of the curves
+               "intervention_ratio": (counters.human_transitions / counters.transitions
+                                      if counters.transitions else None),
                "intervention_ratio_window": (counters.window_human
-                                             / max(counters.window_transitions, 1)),
+                                             / counters.window_transitions
+                                             if counters.window_transitions else None),
                "episodes_window": counters.window_episodes,
                "taken_over_window": (counters.window_taken_over / counters.window_episodes
                                      if counters.window_episodes else None),

@@ -62,7 +62,11 @@ def test_a_tiny_run_writes_the_run_folder(tiny, tmp_path, capsys):
         assert (run_dir / name).is_file()
     assert (run_dir / "success_rate.png").read_bytes()[:4] == b"\x89PNG"
     assert (run_dir / "checkpoints" / "LATEST").read_text() == "transitions-00000060"
-    assert "| ACT-2 base |" in out.out and "| res_hil, 0.142857 min |" in out.out
+    assert "| ACT-2 base |" in out.out and "| res_hil, 0.14 min |" in out.out
+    assert "(last 0.071 min)" in out.out  # minutes rounded for people
+    # no intervention ratio before the first transition (no made-up 0 to plot)
+    assert rows[0]["intervention_ratio"] == rows[0]["intervention_ratio_window"] == ""
+    assert float(rows[1]["intervention_ratio"]) >= 0
     assert str(run_dir / "success_rate.png") in out.out
     assert any((run_dir / "logs").rglob("*.csv"))  # TorchRL's CSV logger
     timing = json.loads((run_dir / "timing.json").read_text())
