@@ -81,8 +81,9 @@ class TrainConfig:
                "nobody, or a person at the keyboard, with a SpaceMouse or a gamepad, "
                "watching the MuJoCo viewer (docs/human-in-the-loop.md: Putting a human in "
                "the loop)")
-    logger: Literal["csv", "tensorboard", "wandb"] = _field(
-        "csv", "TorchRL logger for scalars (metrics.csv is always written)")
+    logger: Literal["csv", "tensorboard", "wandb", "mlflow"] = _field(
+        "csv", "TorchRL logger for scalars (metrics.csv is always written); tensorboard, "
+               "wandb and mlflow are extras: pip install \"reshil[tensorboard]\"")
     device: str = _field("auto", "learner device: auto (cuda when present), cpu or cuda")
     threads: int = _field(1, "torch threads (1: the env and the learner share the cores)",
                           "positive")

@@ -293,20 +293,25 @@ def drop_logged_after(log_dir: pathlib.Path, transitions: int) -> None:
         files.atomic_write_text(path, "".join(kept))
 
 
-LOGGER_PACKAGES = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb"}
+# The package each TorchRL logger backend imports; each is an extra of reshil's of its name.
+LOGGER_PACKAGES = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb",
+                   "mlflow": "mlflow"}
 
 
 def check_logger(kind: str) -> None:
-    """Fails before any work when the logger's backend is not installed."""
+    """Fails before any work when the logger's backend is not installed, naming the extra
+    that installs it."""
     import importlib.util
 
     package = LOGGER_PACKAGES.get(kind)
     if package is not None and importlib.util.find_spec(package) is None:
-        raise ValueError(f"logger={kind} needs the {package} package: pip install {package}")
+        raise ValueError(f"logger={kind} needs the {package} package: "
+                         f"pip install \"reshil[{kind}]\"")
 
 
 def make_logger(kind: str, run_dir: str | pathlib.Path, recipe: str):
-    """TorchRL's logger of ``kind`` (csv, tensorboard, wandb) writing under RUN_DIR/logs."""
+    """TorchRL's logger of ``kind`` (csv, tensorboard, wandb, mlflow) writing under
+    RUN_DIR/logs."""
     from torchrl.record.loggers import get_logger
 
     log_dir = pathlib.Path(run_dir) / "logs"

@@ -158,3 +158,17 @@ def test_presets_are_a_few_flags_over_res_hil():
     with pytest.raises(ValueError, match=r"unknown recipe 'res_hill' \(did you mean "
                                          r"'res_hil'\?\); recipes: act, act_100, hil_serl, res_hil, naive_res_hil"):
         recipes.resolve("res_hill")
+
+
+@pytest.mark.parametrize("backend", ["tensorboard", "wandb", "mlflow"])
+def test_a_logger_backend_that_is_not_installed_names_its_extra(backend):
+    import importlib.util
+
+    from reshil import run_folder
+
+    assert TrainConfig.from_overrides([f"logger={backend}"]).logger == backend
+    if importlib.util.find_spec(backend) is not None:
+        pytest.skip(f"{backend} is installed here")
+    with pytest.raises(ValueError, match=f'^logger={backend} needs the {backend} package: '
+                                         f'pip install "reshil\\[{backend}\\]"$'):
+        run_folder.check_logger(backend)

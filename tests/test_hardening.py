@@ -296,7 +296,7 @@ def test_overwrite_removes_a_run_only_once_the_new_one_can_start(finished_run, t
                           "logger=wandb" if importlib.util.find_spec("wandb") is None
                           else "logger=csv", "--out", run, "--overwrite"], capsys)
     if importlib.util.find_spec("wandb") is None:
-        _assert_refused(code, err, name="pip install wandb")
+        _assert_refused(code, err, name='pip install "reshil[wandb]"')
         assert sorted(str(p.relative_to(run)) for p in run.rglob("*")) == before
 
 
