@@ -22,7 +22,7 @@ import time
 import torch
 
 import reshil
-from reshil import base_policy, demos, files, task_tools, tasks
+from reshil import base_policy, demos, files, settings, task_tools, tasks
 from reshil_recipes.common import cache_cell
 
 PAPER = {  # the paper's Table II (final success, %)
@@ -87,7 +87,7 @@ def main() -> None:
     for n_demos in sorted(set(args.demos)):
         label = f"ACT ({n_demos} demos)"
         for task in args.tasks:
-            iterations = base_policy.scaled_iterations(n_demos, args.iterations_per_demo)
+            iterations = settings.scaled_iterations(n_demos, args.iterations_per_demo)
             results = [run_one(task, n_demos, seed, out, iterations, args.episodes)
                        for seed in args.seeds]
             rates = [100 * r["success_rate"] for r in results]

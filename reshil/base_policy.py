@@ -24,17 +24,10 @@ from torchrl.objectives import ACTLoss
 
 import reshil
 from reshil import files, keys
-from reshil.settings import ITERATIONS_PER_DEMO, ACTConfig
+from reshil.settings import ACTConfig
 
 CHECKPOINT_FORMAT = "reshil-act-1"
 STD_FLOOR = 1e-3  # normalisation: features that barely vary in the demos stay finite
-
-
-def scaled_iterations(n_demos: int, per_demo: int = ITERATIONS_PER_DEMO) -> int:
-    """Pretraining iterations for a dataset of ``n_demos`` demonstrations."""
-    if n_demos < 1 or per_demo < 1:
-        raise ValueError(f"n_demos and per_demo must be >= 1, got {n_demos} and {per_demo}")
-    return n_demos * per_demo
 
 
 def chunk_targets(actions: torch.Tensor, episode: torch.Tensor, chunk: int) -> torch.Tensor:

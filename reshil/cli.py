@@ -190,7 +190,7 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from reshil import base_policy, demos, files, tasks
+    from reshil import base_policy, demos, files, settings, tasks
 
     tasks.check_task_name(args.task)
     files.check_output_file(args.out)  # before minutes of training
@@ -198,7 +198,7 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     if metadata["task"] != args.task:
         raise ValueError(f"{args.demos} holds demonstrations of {metadata['task']!r}, "
                          f"not {args.task!r}")
-    iterations = (base_policy.scaled_iterations(metadata["episodes"])
+    iterations = (settings.scaled_iterations(metadata["episodes"])
                   if args.iterations is None else args.iterations)
     config = base_policy.ACTConfig(iterations=iterations, seed=args.seed,
                                    chunk_size=args.chunk_size, hidden_dim=args.hidden_dim)
@@ -248,9 +248,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         saved = folder.read_config()
         recipe, run_dir = saved["recipe"], pathlib.Path(args.resume)
         module, _ = recipes.resolve(recipe)
-        before = TrainConfig.from_dict(saved["config"])
-        config = TrainConfig.from_overrides(overrides, base=before.to_flat())
-        before = before.budget_transitions()
+        saved_config = TrainConfig.from_dict(saved["config"])
+        config = TrainConfig.from_overrides(overrides, base=saved_config.to_flat())
+        before = saved_config.budget_transitions()
         if overrides and config.budget_transitions() == before:
             raise ValueError(f"the budget stays at {before} transitions (with "
                              "budget_transitions_override > 0, that key sets it; "

@@ -41,7 +41,7 @@ from reshil_envs.operator import OperatorSettings
 from reshil.settings import (ACTConfig, BaseConfig, CollectionConfig, EvaluationConfig,
                              LearnerConfig, NetworkConfig, ReplayConfig, SACConfig,
                              ShapingConfig, TD3Config, check_choices, check_fields, check_seed,
-                             hints)
+                             hints, scaled_iterations)
 from reshil.settings import field as _field
 
 CONTROL_HZ = 7  # the paper's control rate (reshil.tasks checks the tasks run at it)
@@ -102,9 +102,9 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         for name in SECTIONS:
-            section = getattr(self, name)
-            if type(section) is not hints(TrainConfig)[name]:
-                raise TypeError(f"{name} must be a {hints(TrainConfig)[name].__name__}, got "
+            section, kind = getattr(self, name), _section_class(name)
+            if type(section) is not kind:
+                raise TypeError(f"{name} must be a {kind.__name__}, got "
                                 f"{type(section).__name__}")
         if self.budget_minutes == 0:  # frozen: resolve the task's budget once, here
             object.__setattr__(self, "budget_minutes", paper_budget_minutes(self.task))
@@ -146,7 +146,8 @@ class TrainConfig:
         """The ACT config a made base is pretrained with: ``act`` with its derived
         iterations (``base.n_demos`` x ``base.iterations_per_demo``) and the run's seed."""
         return dataclasses.replace(
-            self.act, iterations=self.base.n_demos * self.base.iterations_per_demo,
+            self.act, iterations=scaled_iterations(self.base.n_demos,
+                                                   self.base.iterations_per_demo),
             seed=self.seed)
 
     def with_absolute_paths(self) -> TrainConfig:

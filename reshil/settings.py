@@ -10,6 +10,7 @@ simulated operator's settings.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import typing
 from typing import Any, Literal
@@ -18,6 +19,15 @@ from typing import Any, Literal
 # (~170 epochs of batch-64 rows). A fixed 2000 iterations left ACT-100 at ~34 epochs,
 # under-trained: 42% against 84% with 10,000 iterations (easy, seed 0; docs/results.md).
 ITERATIONS_PER_DEMO = 100
+
+
+def scaled_iterations(n_demos: int, per_demo: int = ITERATIONS_PER_DEMO) -> int:
+    """Pretraining iterations for a dataset of ``n_demos`` demonstrations."""
+    if n_demos < 1 or per_demo < 1:
+        raise ValueError(f"n_demos and per_demo must be >= 1, got {n_demos} and {per_demo}")
+    return n_demos * per_demo
+
+
 MAX_SEED = 2**32 - 1  # numpy's generators take seeds in [0, 2**32 - 1]
 # Rows each replay buffer may hold: two buffers of 10M rows of a state task (~0.4 kB a row)
 # take ~8 GB; far beyond any budget here (45 simulated minutes are 18,900 transitions).
@@ -51,7 +61,9 @@ def check_fields(section: Any) -> None:
             raise ValueError(f"{field.name} must be in [0, 1], got {value!r}")
 
 
+@functools.cache
 def hints(cls: type) -> dict:
+    """A class's resolved type hints (once per class: every parsed key asks)."""
     return typing.get_type_hints(cls)
 
 
@@ -311,4 +323,5 @@ class EvaluationConfig:
 
 __all__ = ["ACTConfig", "BaseConfig", "CollectionConfig", "EvaluationConfig", "LearnerConfig",
            "NetworkConfig", "ReplayConfig", "SACConfig", "ShapingConfig", "TD3Config",
-           "check_choices", "check_fields", "check_seed", "field", "hints"]
+           "check_choices", "check_fields", "check_seed", "field", "hints",
+           "scaled_iterations"]
