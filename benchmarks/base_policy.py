@@ -72,7 +72,7 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=tasks.task_names())
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--iterations-per-demo", type=int,
-                        default=base_policy.ITERATIONS_PER_DEMO,
+                        default=settings.ITERATIONS_PER_DEMO,
                         help="pretraining iterations per demonstration (default: %(default)s)")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation configurations")
     # 1: the cells are the ones `reshil train` makes and reuses (base.pretrain_threads=1),
