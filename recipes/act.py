@@ -32,7 +32,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
 
     from .common import evaluation_env, frozen_base, resolve_base
 
-    base_path, _ = resolve_base(config, progress=progress)
+    base_path, dataset = resolve_base(config, progress=progress)
     base = base_policy.load_checkpoint(base_path)
     eval_env = evaluation_env(config, functools.partial(frozen_base, base))
     observation_dim = eval_env.observation_spec[keys.OBSERVATION].shape[-1]
@@ -45,6 +45,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
                                               config.evaluation.seed),
         set_configs=lambda configs: tasks.set_next_configs(eval_env, configs),
         learner=None, buffers=None, random_states={},
+        base_files={"checkpoint": base_path, "demos": dataset},
         policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
                      "base_demonstrations": int(base["demonstrations"])})
 

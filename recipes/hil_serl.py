@@ -97,6 +97,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     return Setup(
         **environments, policy=policy, actor=actor,
         learner=SACLearner(loss, config.learner), buffers=buffers, device=device,
+        base_files={"demos": dataset},
         policy_file={"task": config.task, "base_checkpoint": None, "actor_kind": "gaussian",
                      "base_demonstrations": None, "observation_dim": int(observation_dim),
                      "action_dim": action_dim, "hidden_sizes": list(networks.hidden_sizes)})

@@ -109,6 +109,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     return Setup(
         **environments, policy=exploration_policy(actor, config, action_dim), actor=actor,
         learner=TD3Learner(loss, config.learner), buffers=buffers, device=device,
+        base_files={"checkpoint": base_path, "demos": dataset},
         policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
                      "base_demonstrations": int(base["demonstrations"]),
                      "observation_dim": int(observation_dim), "action_dim": int(action_dim),

@@ -287,7 +287,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if replace:
         folder.lock()  # a run another process is training is never replaced
     try:
-        setup = module.build(config, progress=not args.quiet)
+        # a resumed run rebuilds from the base its folder keeps, wherever the folder is now
+        setup = module.build(folder.rebuild_config(config) if args.resume else config,
+                             progress=not args.quiet)
         if replace:
             # only now: everything the new run needs (its base, demonstrations) is there
             files.remove(run_dir)

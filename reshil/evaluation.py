@@ -136,7 +136,7 @@ def evaluate_run(run_dir: str | pathlib.Path, *, task: str | None = None,
     if not isinstance(policy, dict) or policy.get("format") != POLICY_FORMAT or \
             not isinstance(policy.get("actor"), dict):
         raise files.DataFileError(f"{policy_path} is not a reshil run policy with an actor")
-    setup = module.build(config, progress=progress)
+    setup = module.build(folder.rebuild_config(config), progress=progress)
     from reshil.base_policy import check_state_dict
 
     check_state_dict(setup.actor, policy["actor"], policy_path)

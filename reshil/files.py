@@ -122,6 +122,22 @@ def atomic_torch_save(payload: Any, path: str | pathlib.Path) -> pathlib.Path:
     return path
 
 
+def atomic_copy(source: str | pathlib.Path, target: str | pathlib.Path) -> pathlib.Path:
+    """A file or a folder tree copied to ``target`` through a staging sibling and a rename:
+    ``target`` is never a half copy."""
+    source, target = pathlib.Path(source), pathlib.Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = staging_path(target)
+    remove(staging)
+    if source.is_dir():
+        shutil.copytree(source, staging)
+    else:
+        shutil.copyfile(source, staging)
+    remove(target)
+    os.replace(staging, target)
+    return target
+
+
 def atomic_save_png(figure, path: str | pathlib.Path) -> pathlib.Path:
     """A matplotlib figure as a PNG, through a staging file and a rename; the figure is
     closed."""

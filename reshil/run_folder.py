@@ -8,7 +8,10 @@ The run folder::
     RUN_DIR/timing.json        where the wall time went: collecting (stepping the env,
                                shaping, storing), updating, evaluating, checkpointing
     RUN_DIR/success_rate.png, intervention_ratio.png   against simulated minutes
-    RUN_DIR/policy.pt          the latest policy (base checkpoint path + residual actor)
+    RUN_DIR/policy.pt          the latest policy (the residual actor, and what rebuilds it)
+    RUN_DIR/base/              the run's own copy of its base policy (act.pt) and of its
+                               demonstrations (demos/): the folder evaluates and resumes
+                               where it is moved or copied, without the cache it came from
     RUN_DIR/checkpoints/LATEST the name of the last complete checkpoint
     RUN_DIR/checkpoints/NAME/  state.pt (networks, optimisers, targets, counters, RNG
                                states) and buffers/ (both replay buffers, with the rows
@@ -20,6 +23,7 @@ The run folder::
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import os
 import pathlib
@@ -32,6 +36,7 @@ import torch
 import reshil
 from reshil import files
 from reshil.config import TrainConfig
+from reshil.settings import ACTConfig
 
 if TYPE_CHECKING:
     from reshil.buffers import PairedReplayBuffer
@@ -47,6 +52,9 @@ METRIC_COLUMNS = [
     "episodes_window", "taken_over_window", "mean_abs_residual", "loss_qvalue", "loss_actor",
     "loss_actor_rl", "loss_actor_residual", "loss_actor_bc", "loss_alpha", "alpha",
 ]
+
+# Where a run folder keeps its base (RunFolder.keep_base), relative to the folder.
+BASE_FILES = {"checkpoint": "base/act.pt", "demos": "base/demos"}
 
 CHECKPOINT_NAME = re.compile(r"^transitions-\d{8}$")  # what _checkpoint names them
 LOCK_FILE = "train.lock"
@@ -110,6 +118,34 @@ class RunFolder:
                     files.remove(child)
                     removed.append(child)
         return removed
+
+    def keep_base(self, base_files: dict) -> dict:
+        """Copies the files the run's base comes from (``Setup.base_files``: ``checkpoint``,
+        ``demos``) into RUN_DIR/base; returns their names there, relative to the folder."""
+        kept = {}
+        for name, target in BASE_FILES.items():
+            source = base_files.get(name)
+            if source is not None:
+                if pathlib.Path(source).resolve() != (self.path / target).resolve():
+                    files.atomic_copy(source, self.path / target)
+                kept[name] = target
+        return kept
+
+    def rebuild_config(self, config: TrainConfig) -> TrainConfig:
+        """The config that rebuilds this run's recipe from its own folder: the base and the
+        demonstrations the folder keeps (``keep_base``) in place of where they came from
+        (the checkpoint carries its own ACT settings). A folder written before runs kept
+        their base rebuilds from the paths its config names."""
+        values = {}
+        if (self.path / BASE_FILES["checkpoint"]).is_file():
+            values["base.checkpoint"] = str((self.path / BASE_FILES["checkpoint"]).resolve())
+        if (self.path / BASE_FILES["demos"]).is_dir():
+            values["base.demos"] = str((self.path / BASE_FILES["demos"]).resolve())
+        if not values:
+            return config
+        if "base.checkpoint" in values:
+            config = dataclasses.replace(config, act=ACTConfig())
+        return config.with_values(values)
 
     def write_config(self, recipe: str, config: TrainConfig, extra: dict) -> None:
         self.path.mkdir(parents=True, exist_ok=True)
@@ -293,9 +329,10 @@ def drop_logged_after(log_dir: pathlib.Path, transitions: int) -> None:
         files.atomic_write_text(path, "".join(kept))
 
 
-# The package each TorchRL logger backend imports; each is an extra of reshil's of its name.
-LOGGER_PACKAGES = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb",
-                   "mlflow": "mlflow"}
+# The packages each TorchRL logger backend imports (MLFlowLogger logs hyperparameters
+# through omegaconf); each backend is an extra of reshil's of its name.
+LOGGER_PACKAGES = {"csv": (), "tensorboard": ("tensorboard",), "wandb": ("wandb",),
+                   "mlflow": ("mlflow", "omegaconf")}
 
 
 def check_logger(kind: str) -> None:
@@ -303,10 +340,28 @@ def check_logger(kind: str) -> None:
     that installs it."""
     import importlib.util
 
-    package = LOGGER_PACKAGES.get(kind)
-    if package is not None and importlib.util.find_spec(package) is None:
-        raise ValueError(f"logger={kind} needs the {package} package: "
-                         f"pip install \"reshil[{kind}]\"")
+    missing = [name for name in LOGGER_PACKAGES.get(kind, ())
+               if importlib.util.find_spec(name) is None]
+    if missing:
+        raise ValueError(f"logger={kind} needs the {' and '.join(missing)} package"
+                         f"{'s' if len(missing) > 1 else ''}: pip install \"reshil[{kind}]\"")
+
+
+def hyperparameters(recipe: str, config: TrainConfig) -> dict:
+    """The resolved config as a logger's hyperparameters: one ``section.key`` entry each,
+    every value a number, a string or a flag (what every backend takes; a tuple or None
+    is written as its text)."""
+    flat = {"recipe": recipe, **config.to_flat()}
+    return {name: value if isinstance(value, (bool, int, float, str)) else str(value)
+            for name, value in flat.items()}
+
+
+def log_row(logger, row: dict) -> None:
+    """One metrics row, the same as metrics.csv's, to the TorchRL logger: each column with
+    a value, at the row's transition count."""
+    for name in METRIC_COLUMNS:
+        if name != "transitions" and row.get(name) is not None:
+            logger.log_scalar(name, row[name], step=row["transitions"])
 
 
 def make_logger(kind: str, run_dir: str | pathlib.Path, recipe: str):

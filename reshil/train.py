@@ -32,7 +32,8 @@ from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
 from reshil.evaluation import evaluate_actor
 from reshil.learners import LOSS_TERMS, SACLearner, TD3Learner
 from reshil.report import percent
-from reshil.run_folder import POLICY_FORMAT, STATE_FORMAT, RunFolder, drop_logged_after
+from reshil.run_folder import (POLICY_FORMAT, STATE_FORMAT, RunFolder, drop_logged_after,
+                               hyperparameters, log_row)
 
 
 @dataclasses.dataclass
@@ -62,6 +63,9 @@ class Setup:
         checkpoint replays it on resume, so a resumed run continues exactly (sync mode).
       policy_file: what ``policy.pt`` holds besides the actor weights (base checkpoint,
         sizes), so ``reshil eval --policy run:DIR`` can rebuild the policy.
+      base_files: the files the run's base comes from (``checkpoint``: the base policy,
+        ``demos``: the demonstration dataset), which a new run copies into its folder
+        (``RunFolder.keep_base``) so that the folder rebuilds anywhere.
       success_key: the evaluation env's success flag, read at each episode's last step
         (reshil's tasks write ``("next", "success")``); None for a task with none, whose
         ``success_rate`` and ``mean_cycle_time_s`` are then empty.
@@ -83,6 +87,7 @@ class Setup:
     make_env: Callable[[], EnvBase] | None = None
     episode_start: Callable[[], dict[str, tuple]] | None = None
     success_key: tuple | str | None = ("next", "success")
+    base_files: dict = dataclasses.field(default_factory=dict)
 
 
 
@@ -249,10 +254,14 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
             raise ValueError(f"{folder.path} has collected {counters.transitions} transitions "
                              f"already, beyond a budget of {budget}")
         folder.update_config(config)  # the budget may have been extended
+        _keep_base(setup, folder)  # a folder from before runs kept their base keeps it now
     else:  # a new run, or one stopped before its first checkpoint: from the start
+        _keep_base(setup, folder)
         folder.write_config(recipe, config, {"policy_file": setup.policy_file})
     if logger is not None:
         drop_logged_after(folder.path / "logs", counters.transitions if rows else -1)
+        if not rows:  # a new run (or one that never reached its first row): log its config
+            logger.log_hparams(hyperparameters(recipe, config))
     collection = Collection(setup) if setup.env is not None else None  # None: async
     started = time.perf_counter() - counters.wall_s
     terms: list[dict] = []
@@ -285,9 +294,7 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
         folder.write_metrics(rows)
         folder.plot(rows, title=f"{recipe} ({config.task}, seed {config.seed})")
         if logger is not None:
-            for name, value in row.items():
-                if value is not None:
-                    logger.log_scalar(name, value, step=counters.transitions)
+            log_row(logger, row)
         clock = time.perf_counter()
         _checkpoint(setup, folder, counters, collection)
         counters.checkpoint_s += time.perf_counter() - clock
@@ -419,6 +426,7 @@ def _evaluate_frozen(setup: Setup, config: TrainConfig, folder: RunFolder, *, re
     """A frozen policy on the training schedule. Nothing is collected or learned, and its
     evaluation is deterministic (fixed configurations, no noise, no operator), so it is
     evaluated once and that result is the row of every evaluation point."""
+    _keep_base(setup, folder)
     folder.write_config(recipe, config, {"policy_file": setup.policy_file})
     result = evaluate_actor(setup)
     every, budget = config.eval_every_transitions(), config.budget_transitions()
@@ -428,11 +436,17 @@ def _evaluate_frozen(setup: Setup, config: TrainConfig, folder: RunFolder, *, re
     folder.write_metrics(rows)
     folder.plot(rows, title=f"{recipe} ({config.task}, seed {config.seed})")
     if logger is not None:
+        logger.log_hparams(hyperparameters(recipe, config))
         for row in rows:
-            for name in ("success_rate", "mean_cycle_time_s"):
-                if row[name] is not None:
-                    logger.log_scalar(name, row[name], step=row["transitions"])
+            log_row(logger, row)
     return rows
+
+
+def _keep_base(setup: Setup, folder: RunFolder) -> None:
+    """The run's base copied into its folder, and ``policy.pt`` naming it there."""
+    kept = folder.keep_base(setup.base_files)
+    if "checkpoint" in kept:
+        setup.policy_file = {**setup.policy_file, "base_checkpoint": kept["checkpoint"]}
 
 
 def _checkpoint(setup: Setup, folder: RunFolder, counters: Counters,

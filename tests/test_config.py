@@ -161,14 +161,16 @@ def test_presets_are_a_few_flags_over_res_hil():
 
 
 @pytest.mark.parametrize("backend", ["tensorboard", "wandb", "mlflow"])
-def test_a_logger_backend_that_is_not_installed_names_its_extra(backend):
+def test_a_logger_backend_that_is_not_installed_names_its_extra(backend, monkeypatch):
     import importlib.util
 
     from reshil import run_folder
 
     assert TrainConfig.from_overrides([f"logger={backend}"]).logger == backend
-    if importlib.util.find_spec(backend) is not None:
-        pytest.skip(f"{backend} is installed here")
-    with pytest.raises(ValueError, match=f'^logger={backend} needs the {backend} package: '
+    found = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",  # as on a machine without it
+                        lambda name, *args: None if name == backend else found(name, *args))
+    with pytest.raises(ValueError, match=f'^logger={backend} needs the {backend}'
+                                         f'( and \\w+ packages| package): '
                                          f'pip install "reshil\\[{backend}\\]"$'):
         run_folder.check_logger(backend)

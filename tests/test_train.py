@@ -198,6 +198,42 @@ def test_a_run_folder_resumes_from_any_working_directory(tiny, tmp_path, capsys,
     assert code == 0, out.err
 
 
+def test_a_moved_run_folder_evaluates_and_resumes_without_its_cache(tiny, tmp_path, capsys):
+    """The folder keeps its base and demonstrations: moved to another place, with the
+    checkpoint and cache it was trained from gone, it evaluates as before and resumes."""
+    import shutil
+
+    given = dict(item.split("=", 1) for item in tiny)
+    own = tmp_path / "source"
+    shutil.copytree(given["base.cache"], own / "cache")
+    shutil.copyfile(given["base.checkpoint"], own / "act.pt")
+    overrides = [f"{key}={value}" for key, value in given.items()
+                 if key not in ("base.cache", "base.checkpoint")]
+    code, out = _train(capsys, "res_hil", *overrides, f"base.cache={own / 'cache'}",
+                       f"base.checkpoint={own / 'act.pt'}", "budget_transitions_override=30",
+                       "--out", str(tmp_path / "run"))
+    assert code == 0, out.err
+    assert torch.load(tmp_path / "run" / "policy.pt",
+                      weights_only=True)["base_checkpoint"] == "base/act.pt"
+    assert (tmp_path / "run" / "base" / "act.pt").read_bytes() == \
+        (own / "act.pt").read_bytes()
+    before = cli.main(["eval", "--policy", f"run:{tmp_path / 'run'}", "--json", "--quiet"])
+    assert before == 0
+    expected = json.loads(capsys.readouterr().out)
+
+    shutil.rmtree(own)  # the cache and the checkpoint the run was made from are gone
+    moved = tmp_path / "elsewhere" / "moved"
+    moved.parent.mkdir()
+    shutil.move(tmp_path / "run", moved)
+    assert cli.main(["eval", "--policy", f"run:{moved}", "--json", "--quiet"]) == 0
+    assert json.loads(capsys.readouterr().out) == expected
+    code, out = _train(capsys, "--resume", str(moved), "budget_transitions_override=60")
+    assert code == 0, out.err
+    assert [int(r["transitions"]) for r in _metrics(moved)] == [0, 30, 60]
+    assert torch.load(moved / "policy.pt", weights_only=True)["base_checkpoint"] == \
+        "base/act.pt"
+
+
 def test_crash_leftovers_are_removed_on_the_next_start(tiny, tmp_path, capsys):
     run_dir = tmp_path / "run"
     code, out = _train(capsys, "res_hil", *tiny, "budget_transitions_override=30",
@@ -223,6 +259,64 @@ def test_the_csv_logger_has_one_row_per_step_after_a_resume(tiny, tmp_path, caps
     run_folder.drop_logged_after(run_dir / "logs", 60)
     steps = [line.split(",")[0] for line in log.read_text().splitlines()]
     assert steps == ["0", "30", "60"]
+
+
+def test_every_metric_and_the_config_go_through_the_chosen_logger(tiny, tmp_path, capsys):
+    """logger=tensorboard: TensorBoard's event files hold each metrics.csv column with a
+    value, at each row's transitions, and the resolved config as hyperparameters."""
+    pytest.importorskip("tensorboard")  # the dev extra installs it
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run_dir = tmp_path / "run"
+    code, out = _train(capsys, "res_hil", *tiny, "logger=tensorboard", "--out", str(run_dir))
+    assert code == 0, out.err
+    rows = _metrics(run_dir)
+    events = {}
+    for path in (run_dir / "logs").rglob("events.out.tfevents.*"):
+        accumulator = EventAccumulator(str(path.parent))
+        accumulator.Reload()
+        events[path.parent] = accumulator
+    scalars = {tag: [(event.step, event.value) for event in accumulator.Scalars(tag)]
+               for accumulator in events.values() for tag in accumulator.Tags()["scalars"]}
+    for column in run_folder.METRIC_COLUMNS[1:]:
+        expected = [(int(row["transitions"]), pytest.approx(float(row[column]), rel=1e-6))
+                    for row in rows if row[column] != ""]
+        assert scalars.get(column, []) == expected, column
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    logged = {}
+    for accumulator in events.values():
+        try:
+            content = accumulator.PluginTagToContent("hparams")
+        except KeyError:  # the scalars' event file; add_hparams writes one of its own
+            continue
+        for blob in content.values():
+            start = plugin_data_pb2.HParamsPluginData.FromString(blob).session_start_info
+            for name, value in start.hparams.items():
+                logged[name] = getattr(value, value.WhichOneof("kind"))
+    config = TrainConfig.from_overrides([*tiny, "logger=tensorboard"]).with_absolute_paths()
+    assert logged["recipe"] == "res_hil"
+    assert logged["replay.batch_size"] == config.replay.batch_size
+    assert logged["networks.hidden_sizes"] == str(config.networks.hidden_sizes)
+    assert len(logged) == len(config.to_flat()) + 1
+
+
+def test_a_missing_logger_backend_is_one_line_before_anything_runs(tmp_path, capsys,
+                                                                   monkeypatch):
+    import importlib.util
+
+    found = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",  # a machine without tensorboard
+                        lambda name, *args: None if name == "tensorboard" else found(name, *args))
+    cache = tmp_path / "cache"
+    with pytest.raises(SystemExit) as stop:
+        _train(capsys, "res_hil", "logger=tensorboard", f"base.cache={cache}",
+               "--out", str(tmp_path / "run"))
+    assert stop.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        'reshil train: error: logger=tensorboard needs the tensorboard package: '
+        'pip install "reshil[tensorboard]"']
+    assert not cache.exists() and not (tmp_path / "run").exists()  # nothing collected
 
 
 def test_a_crash_while_checkpointing_keeps_the_last_good_one(tiny, tmp_path, monkeypatch):
