@@ -174,6 +174,14 @@ def at_minutes(rows: list[dict], minutes: float) -> dict | None:
 
 def mean_curve(runs: list[list[dict]], column: str) -> list[tuple[float, float]]:
     """(minutes, mean over seeds) at the evaluation points every seed has."""
+    return [(minutes, mean) for minutes, mean, _, _ in spread_curve(runs, column)]
+
+
+def spread_curve(runs: list[list[dict]], column: str
+                 ) -> list[tuple[float, float, float, float]]:
+    """(minutes, mean, lowest, highest over seeds) at the evaluation points every seed
+    has; a point where no seed has a value (the first row's intervention ratio) is left
+    out, not drawn as 0."""
     points = set.intersection(*[{row["transitions"] for row in rows} for rows in runs]) \
         if runs else set()
     curve = []
@@ -182,7 +190,8 @@ def mean_curve(runs: list[list[dict]], column: str) -> list[tuple[float, float]]
                   for rows in runs]
         values = [v for v in values if v is not None]
         if values:
-            curve.append((transitions / TRANSITIONS_PER_MINUTE, statistics.mean(values)))
+            curve.append((transitions / TRANSITIONS_PER_MINUTE, statistics.mean(values),
+                          min(values), max(values)))
     return curve
 
 
@@ -277,7 +286,9 @@ def ablation_table(data: dict[tuple[str, str], list[list[dict]]], task: str,
 
 def figures(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
             methods: list[str], folder: pathlib.Path) -> list[pathlib.Path]:
-    """Success rate and intervention ratio against simulated minutes, per task."""
+    """Success rate and intervention ratio against simulated minutes, per task: each
+    method's mean over seeds, shaded from its lowest to its highest seed; the frozen
+    ACT bases as lines."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -294,7 +305,7 @@ def figures(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
                 runs = data.get((task, method))
                 if not runs:
                     continue
-                curve = mean_curve(runs, column)
+                curve = spread_curve(runs, column)
                 if not curve:
                     continue
                 if method in FROZEN:
@@ -303,14 +314,18 @@ def figures(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
                                      method == "act" else "black", label=LABELS[method])
                         drawn = True
                     continue
-                axes.plot(*zip(*curve), marker="o", markersize=3,
-                          label=LABELS.get(method, method))
+                minutes, mean, low, high = zip(*curve)
+                (line,) = axes.plot(minutes, mean, marker="o", markersize=3,
+                                    label=f"{LABELS.get(method, method)} ({len(runs)} seeds)")
+                if len(runs) > 1:
+                    axes.fill_between(minutes, low, high, color=line.get_color(), alpha=0.15,
+                                      linewidth=0)
                 drawn = True
             if not drawn:
                 pyplot.close(figure)
                 continue
             axes.set_xlabel("training time (simulated minutes at 7 Hz)")
-            axes.set_ylabel(f"{label} (mean of seeds)")
+            axes.set_ylabel(f"{label} (mean; shaded: seeds' range)")
             axes.set_ylim(-0.02, 1.02)
             axes.set_title(task)
             axes.grid(alpha=0.3)

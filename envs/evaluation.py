@@ -72,11 +72,14 @@ def run_episode(
     *,
     operator: Operator | None = None,
     config=None,
+    observe: Callable[[str | None], None] | None = None,
 ) -> EpisodeResult:
     """Runs one episode; the operator, if any, overrides the policy when it intervenes.
 
     ``policy`` maps the observation dict to an action; if it has a ``reset`` method it is
-    called at the start. ``config`` pins the initial configuration.
+    called at the start. ``config`` pins the initial configuration. ``observe``, if given,
+    is called after the reset and after every step (to film the episode) with why the
+    operator drove that step, or None where the policy did.
     """
     if config is not None:
         env.task.set_next_initial_config(config)
@@ -84,6 +87,8 @@ def run_episode(
     for agent in (policy, operator):
         if hasattr(agent, "reset"):
             agent.reset()
+    if observe is not None:
+        observe(None)
     human_steps, episode_return, takeovers, in_control = 0, 0.0, [], False
     while not timestep.last():
         action = np.asarray(policy(timestep.observation), dtype=np.float64)
@@ -96,6 +101,8 @@ def run_episode(
                 action, human_steps = human, human_steps + 1
         timestep = env.step(action)
         episode_return += float(timestep.reward)
+        if observe is not None:
+            observe(takeovers[-1] if in_control else None)
     task = env.task
     return EpisodeResult(success=bool(task.success), steps=task.steps, human_steps=human_steps,
                          failure=task.failure, episode_return=episode_return,

@@ -52,7 +52,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                     disable=args.quiet, file=sys.stderr)
 
     summary = task_tools.evaluate(args.task, args.policy, episodes=args.episodes,
-                                  seed=args.seed, operator=args.operator, progress=progress)
+                                  seed=args.seed, operator=args.operator, progress=progress,
+                                  video=args.video, video_episodes=args.video_episodes)
     if args.json:
         print(json.dumps(summary))
         return 0
@@ -70,6 +71,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         reasons = ", ".join(f"{k}: {v}" for k, v in summary["takeovers"].items())
         rows.append(("episodes taken over", f"{summary['episodes_taken_over']}"
                                              + (f" (takeovers: {reasons})" if reasons else "")))
+    rows += [("video", path) for path in summary.get("videos", [])]
     width = max(len(name) for name, _ in rows)
     for name, value in rows:
         print(f"{name:<{width}}  {value}")
@@ -100,13 +102,17 @@ def _eval_run(args: argparse.Namespace) -> int:
                          "policy is evaluated as its training evaluated it, with no operator")
     summary = evaluation.evaluate_run(args.policy.removeprefix("run:"), task=args.task,
                                       episodes=args.episodes, seed=args.seed,
-                                      progress=not args.quiet)
+                                      progress=not args.quiet, video=args.video,
+                                      video_episodes=args.video_episodes)
     if args.json:
         print(json.dumps(summary))
         return 0
+    videos = summary.pop("videos", [])
     width = max(map(len, summary))
     for name, value in summary.items():
         print(f"{name:<{width}}  {'-' if value is None else value}")
+    for path in videos:
+        print(f"{'video':<{width}}  {path}")
     return 0
 
 
@@ -183,6 +189,45 @@ def _cmd_demos_info(args: argparse.Namespace) -> int:
         elif isinstance(value, dict):
             value = ", ".join(f"{library} {version}" for library, version in value.items())
         print(f"{name.replace('_', ' '):<{width}}  {value}")
+    return 0
+
+
+def _cmd_demos_show(args: argparse.Namespace) -> int:
+    from reshil import demos
+
+    result = demos.film(args.path, args.episode, args.out)
+    how = "replayed in the simulator" if result["replayed"] else "its camera frames"
+    print(f"episode {result['episode']} ({result['steps']} steps, {how}): {result['path']}")
+    return 0
+
+
+def _cmd_demos_export(args: argparse.Namespace) -> int:
+    from reshil import lerobot
+
+    if args.source.startswith("run:"):
+        path, episodes = lerobot.export_interventions(args.source.removeprefix("run:"),
+                                                      args.out, overwrite=args.overwrite)
+        print(f"wrote the {episodes} episodes with a takeover to {path}")
+    else:
+        path = lerobot.export_dataset(args.source, args.out, overwrite=args.overwrite)
+        print(f"wrote {path}")
+    return 0
+
+
+def _cmd_demos_import(args: argparse.Namespace) -> int:
+    _ignore_torchrl_deprecations()  # TorchRL's LeRobot helpers import its collectors
+    from reshil import lerobot
+
+    columns = {}
+    for item in args.columns:
+        part, equals, column = item.partition("=")
+        if not equals or not column:
+            raise ValueError(f"expected PART=COLUMN, got {item!r}")
+        columns[part] = column
+    path, metadata = lerobot.import_dataset(args.source, args.out, task=args.task,
+                                            key_map=columns, overwrite=args.overwrite)
+    print(f"wrote {metadata['episodes']} demonstrations ({metadata['transitions']} "
+          f"transitions) of {metadata['task']} to {path}")
     return 0
 
 
@@ -449,6 +494,12 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
                                   "operator's reason); for run: recipe, task, episodes, "
                                   "transitions, success_rate, mean_cycle_time_s, "
                                   "mean_abs_residual")
+    eval_parser.add_argument("--video", metavar="DIR",
+                             help="film the first --video-episodes episodes into DIR as "
+                                  "MP4s: the scene and wrist cameras side by side, the "
+                                  "operator's takeovers framed in red, the outcome at the end")
+    eval_parser.add_argument("--video-episodes", type=_positive, default=3,
+                             help="how many episodes --video films (default: 3)")
     eval_parser.add_argument("--quiet", action="store_true", help="no progress bar")
     eval_parser.set_defaults(func=_cmd_eval)
 
@@ -509,6 +560,51 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
     info_parser.add_argument("path", help="dataset directory")
     info_parser.add_argument("--json", action="store_true", help="print one JSON object")
     info_parser.set_defaults(func=_cmd_demos_info)
+
+    show_parser = demos_commands.add_parser(
+        "show", help="film one demonstration as an MP4",
+        description="Film episode N of a dataset: a recorded episode is replayed in the "
+                    "simulator from its initial configuration with its recorded actions "
+                    "(and must end as recorded), the scene and wrist cameras side by side; "
+                    "an imported dataset's camera frames are shown as they are.")
+    show_parser.add_argument("path", help="dataset directory")
+    show_parser.add_argument("--episode", type=_integer, default=0,
+                             help="episode number, from 0 (default: 0)")
+    show_parser.add_argument("--out", required=True, help="MP4 file to write")
+    show_parser.set_defaults(func=_cmd_demos_show)
+
+    export_parser = demos_commands.add_parser(
+        "export-lerobot", help="write a dataset, or a run's takeover episodes, as a "
+                               "LeRobotDataset",
+        description="Write a demonstration dataset (DATASET), or the episodes of a run in "
+                    "which the operator took over (run:RUN_DIR, from its last checkpoint), "
+                    "as a LeRobotDataset v3.0 folder (parquet frames, MP4 cameras, meta/; "
+                    "reshil/lerobot.py lists the columns). Needs pyarrow: "
+                    "pip install \"reshil[lerobot]\".")
+    export_parser.add_argument("source", help="dataset directory, or run:RUN_DIR")
+    export_parser.add_argument("--out", required=True, help="LeRobot dataset folder to write")
+    export_parser.add_argument("--overwrite", action="store_true",
+                               help="replace an existing LeRobot dataset at --out")
+    export_parser.set_defaults(func=_cmd_demos_export)
+
+    import_parser = demos_commands.add_parser(
+        "import-lerobot", help="read a LeRobotDataset as demonstrations of a task",
+        description="Read a LeRobotDataset v3.0 folder (state, actions, cameras) as a "
+                    "demonstration dataset of TASK, for `reshil pretrain`. Its observation "
+                    "must be the task's flat state observation, its action the 6-D relative "
+                    "motion, at 7 Hz. Name the columns with PART=COLUMN (parts: "
+                    "observation, action, next_observation, reward, done; defaults: "
+                    "observation.state, action, next.observation.state, next.reward, "
+                    "next.done; the last three may be missing). Needs pyarrow: "
+                    "pip install \"reshil[lerobot]\".")
+    import_parser.add_argument("source", help="LeRobot dataset folder")
+    import_parser.add_argument("columns", nargs="*", metavar="PART=COLUMN",
+                               help="where a part of each transition is (see above)")
+    import_parser.add_argument("--task", required=True, help="task name (see `reshil tasks`)")
+    import_parser.add_argument("--out", required=True, help="dataset directory to write")
+    import_parser.add_argument("--overwrite", action="store_true",
+                               help="replace an existing dataset at --out")
+    import_parser.set_defaults(func=_cmd_demos_import)
 
     teleop_parser = commands.add_parser(
         "teleop", help="drive a simulated task by hand in the MuJoCo viewer",

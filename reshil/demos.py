@@ -7,11 +7,16 @@ A dataset is a directory:
   ``metadata["observation_keys"]``, as ``reshil.tasks.make_env`` builds it), ``action``
   [N, 6] float32, ``episode`` and ``step`` [N] int64, and under ``next``: ``observation``,
   ``reward`` [N, 1] float32, ``done`` and ``terminated`` [N, 1] bool (True on each
-  episode's last step; every recorded episode succeeded).
+  episode's last step; every recorded episode succeeded). A dataset imported from
+  LeRobot (``reshil.lerobot``) may hold camera frames too: ``images/CAM`` [N, H, W, 3]
+  uint8.
 - ``metadata.json``: ``schema``, ``task``, ``seed``, ``episodes``, ``transitions``,
   ``attempts``, ``observation_keys``, ``observation_dim``, ``action_dim``, ``control_hz``,
   ``demonstrator`` (its settings), ``reshil_version``, ``libraries`` (the versions of
-  ``reshil.library_versions()``), ``created`` (UTC).
+  ``reshil.library_versions()``), ``created`` (UTC), and for a recorded dataset
+  ``episode_attempts``: which attempt each episode was, so its initial configuration
+  (the attempt's in ``demonstration_configs(seed)``) and so the episode can be replayed
+  (``film``).
 
 It is written to a staging directory and renamed into place, so a crash never leaves a
 half-written dataset where a complete one is expected; ``data/MANIFEST.json`` records each
@@ -25,6 +30,7 @@ import os
 import pathlib
 from typing import Callable
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
@@ -164,6 +170,7 @@ def collect(task: str, *, episodes: int, seed: int, out: str | pathlib.Path,
     metadata = {
         "schema": SCHEMA, "task": task, "seed": seed, "episodes": episodes,
         "transitions": data.shape[0], "attempts": run["attempts"],
+        "episode_attempts": run["episode_attempts"],
         "observation_keys": run["observation_keys"],
         "observation_dim": int(data[keys.OBSERVATION].shape[-1]),
         "action_dim": int(data[keys.ACTION].shape[-1]), "control_hz": tasks.CONTROL_HZ,
@@ -172,6 +179,65 @@ def collect(task: str, *, episodes: int, seed: int, out: str | pathlib.Path,
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
     return save_dataset(out, data, metadata, overwrite=overwrite), metadata
+
+
+def film(path: str | pathlib.Path, episode: int, out: str | pathlib.Path, *,
+         size: int = 160) -> dict:
+    """An MP4 of demonstration ``episode`` of the dataset at ``path`` (``reshil.video``).
+    A recorded dataset's episode is replayed in the simulator from its initial
+    configuration with its recorded actions, and must end as it was recorded (a success
+    at its recorded length); a dataset with camera frames (``images/CAM``) shows those."""
+    from reshil import tasks, video
+
+    data, metadata = load_dataset(path)
+    if not 0 <= episode < metadata["episodes"]:
+        raise ValueError(f"{path} holds episodes 0..{metadata['episodes'] - 1}, not {episode}")
+    out = files.check_output_file(out)
+    rows = data[data["episode"] == episode]
+    steps = rows.shape[0]
+    if "images" in data.keys():
+        cameras = rows.get("images")
+        frames = [np.concatenate([cameras.get(name)[index].numpy()
+                                  for name in sorted(cameras.keys())], axis=1)
+                  for index in range(steps)]
+        written = video.write_mp4(frames, out)
+        return {"path": str(written), "episode": episode, "steps": steps, "replayed": False}
+    starts = metadata.get("episode_attempts")
+    if not isinstance(starts, list) or len(starts) != metadata["episodes"]:
+        raise files.DataFileError(f"{path} does not record where each episode started "
+                                  "(metadata.json: episode_attempts; datasets collected "
+                                  "before it was kept): collect it again to film it")
+    env = tasks.load(metadata["task"], seed=metadata["seed"])
+    configs = tasks.demonstration_configs(env, metadata["seed"])
+    for _ in range(int(starts[episode])):
+        next(configs)
+    env.task.set_next_initial_config(next(configs))
+    env.reset()
+    filmer = video.Filmer(env, size=size, driver=_driver(metadata))
+    filmer.capture()
+    for action in rows[keys.ACTION].double().numpy():
+        timestep = env.step(action)
+        filmer.capture()
+        if timestep.last():
+            break
+    replayed = {"success": bool(env.task.success), "steps": int(env.task.steps)}
+    reason = "" if env.task.success else video.failure_reason(env)
+    frames = filmer.finish(success=replayed["success"], reason=reason)
+    env.close()
+    if replayed != {"success": True, "steps": steps}:
+        raise RuntimeError(f"episode {episode} of {path} replays as a "
+                           f"{'success' if replayed['success'] else 'failure'} in "
+                           f"{replayed['steps']} steps, recorded as a success in {steps}: "
+                           "the simulator or the task changed since it was recorded")
+    written = video.write_mp4(frames, out)
+    return {"path": str(written), "episode": episode, "steps": steps, "replayed": True}
+
+
+def _driver(metadata: dict) -> str:
+    demonstrator = metadata.get("demonstrator") or {}
+    if demonstrator.get("kind") == "person":
+        return f"person ({demonstrator.get('device', 'device')})"
+    return "scripted demonstrator"
 
 
 def summary(path: str | pathlib.Path) -> dict:

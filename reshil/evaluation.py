@@ -110,18 +110,62 @@ def _batched_episodes(setup: Setup, act: Callable, max_steps: int = 100_000):
                    int(steps[row]) * width)
 
 
+def film_actor(setup: Setup, out: str | pathlib.Path, *, episodes: int,
+               residual: bool = True, max_steps: int = 100_000) -> list[pathlib.Path]:
+    """MP4s of the actor on the first ``episodes`` evaluation configurations, evaluated as
+    ``evaluate_actor`` does (no noise, no operator), one file each in ``out``
+    (``reshil.video``). The evaluation env must be one of reshil's tasks; a batched one
+    films its first sub-env, the others idle."""
+    from reshil import tasks, video
+
+    if not tasks.is_task_env(setup.eval_env):
+        raise ValueError("only the episodes of reshil's tasks can be filmed")
+    env, composer = setup.eval_env, tasks.first_composer_env(setup.eval_env)
+    act = _evaluation_policy(setup, residual=residual)
+    first = torch.arange(env.batch_size[0]) == 0 if env.batch_size else None
+    paths = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for index, config in enumerate(setup.eval_configs[:episodes]):
+            setup.set_configs([config])
+            filmer = video.Filmer(composer)
+            td = env.reset()
+            filmer.capture()
+            for _ in range(max_steps):
+                td = act(td)
+                if first is not None:
+                    td.set("_step", first.clone())
+                td = env.step(td)
+                filmer.capture()
+                if bool(td.get(("next", keys.DONE)).reshape(-1)[0]):
+                    break
+                td = step_mdp(td)
+            else:
+                raise RuntimeError(f"the filmed episode still runs after {max_steps} steps")
+            success = setup.success_key is not None and \
+                bool(td.get(setup.success_key).reshape(-1)[0])
+            reason = "" if success else video.failure_reason(composer)
+            paths.append(video.write_mp4(filmer.finish(success=success, reason=reason),
+                                         pathlib.Path(out) / video.film_name(index, success,
+                                                                             reason)))
+    return paths
+
+
 def evaluate_run(run_dir: str | pathlib.Path, *, task: str | None = None,
                  episodes: int | None = None, seed: int | None = None,
-                 progress: bool = False) -> dict:
+                 progress: bool = False, video: str | pathlib.Path | None = None,
+                 video_episodes: int = 3) -> dict:
     """A run's final policy (``RUN_DIR/policy.pt``) evaluated as its training evaluated it:
     its recipe rebuilt from ``config.json`` (``reshil.recipes``), the actor's weights
     loaded, and ``evaluate_actor`` on the recipe's evaluation env, ``episodes`` fixed
     configurations of ``seed`` (the run's ``evaluation.episodes`` and ``evaluation.seed`` when
     omitted). Works for any recipe, reshil's tasks or not; ``task``, if given, must be the
-    run's."""
+    run's. ``video``: a folder to film the first ``video_episodes`` of them into
+    (``film_actor``; reshil's tasks)."""
     from reshil import recipes
 
     folder = RunFolder(run_dir)
+    if video is not None:
+        files.check_output_folder(video)  # before the minutes the evaluation takes
     saved = folder.read_config()
     module, _ = recipes.resolve(saved["recipe"])
     changes = {"evaluation.episodes": episodes, "evaluation.seed": seed}
@@ -141,8 +185,12 @@ def evaluate_run(run_dir: str | pathlib.Path, *, task: str | None = None,
 
     check_state_dict(setup.actor, policy["actor"], policy_path)
     setup.actor.load_state_dict(policy["actor"])
-    return {"recipe": saved["recipe"], "task": config.task,
-            "episodes": config.evaluation.episodes, "transitions": policy.get("transitions"),
-            **evaluate_actor(setup)}
+    result = {"recipe": saved["recipe"], "task": config.task,
+              "episodes": config.evaluation.episodes, "transitions": policy.get("transitions"),
+              **evaluate_actor(setup)}
+    if video is not None:
+        result["videos"] = [str(path) for path in
+                            film_actor(setup, video, episodes=video_episodes)]
+    return result
 
 

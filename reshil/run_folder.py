@@ -272,8 +272,12 @@ class RunFolder:
     def write_policy(self, policy: dict) -> None:
         files.atomic_torch_save(policy, self.path / "policy.pt")
 
-    def plot(self, rows: list[dict], *, title: str) -> list[pathlib.Path]:
-        """Success rate and intervention ratio against simulated minutes."""
+    def plot(self, rows: list[dict], *, title: str,
+             start_label: str = "at the start of training") -> list[pathlib.Path]:
+        """Success rate and intervention ratio against simulated minutes, the first
+        evaluation's success rate as a dashed line (``start_label``: what it is; for a
+        residual run, the base alone); a point without a value (the first row's
+        intervention ratio) is not drawn."""
         import matplotlib
 
         matplotlib.use("Agg")
@@ -289,7 +293,7 @@ class RunFolder:
             if column == "success_rate" and rows[0][column] is not None:
                 # the starting level, dashed as the paper's ACT lines
                 axes.axhline(rows[0][column], linestyle="--", color="grey",
-                             label="at the start of training")
+                             label=start_label)
             axes.set_xlabel("training time (simulated minutes at 7 Hz)")
             axes.set_ylabel(label)
             axes.set_ylim(-0.02, 1.02)

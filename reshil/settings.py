@@ -312,6 +312,10 @@ class EvaluationConfig:
         10, "evaluation episodes run side by side, as sub-envs of one TorchRL SerialEnv, so "
             "the base and the actor see them as one batch (1.57x faster than 1, one after "
             "another, on the ACT-20 base's evaluation; docs/results.md: Speed)", "positive")
+    videos: int = field(
+        2, "at the end of a run, this many of its evaluation episodes filmed into "
+           "RUN_DIR/videos (MP4, the task's cameras side by side; 0: none; reshil's tasks)",
+        "non_negative")
 
     def __post_init__(self) -> None:
         check_fields(self)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import pathlib
 from typing import Callable, Literal
 
 import reshil_envs  # first: it sets MUJOCO_GL=egl, which must precede importing dm_control
@@ -16,6 +17,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
+from reshil import files  # noqa: E402
+from reshil import video as reshil_video  # noqa: E402
 from reshil.tasks import (ACTION_DIM, flatten_observation, load,  # noqa: E402
                           observation_keys)
 
@@ -74,6 +77,8 @@ def evaluate(
     seed: int,
     operator: Literal["sim"] | None = None,
     progress: Callable | None = None,
+    video=None,
+    video_episodes: int = 3,
 ) -> dict:
     """Runs ``policy`` on ``episodes`` fixed initial configurations of ``task`` (derived
     from ``seed``, the same for every policy) and summarises the results.
@@ -83,6 +88,8 @@ def evaluate(
     all steps), ``mean_return``, the count of each failure reason, ``episodes_taken_over``
     (episodes with at least one takeover) and ``takeovers`` (the count of takeovers by the
     reason the operator gave); without an operator the last two are 0 and empty.
+    ``video``: a folder the first ``video_episodes`` episodes are filmed into (MP4s,
+    ``reshil.video``; filming does not change the episodes), listed under ``videos``.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -93,16 +100,30 @@ def evaluate(
     human = reshil_envs.SimulatedOperator(env, seed=seed) if operator == "sim" else None
     configs = reshil_envs.evaluation_configs(env, episodes, seed)
     iterator = progress(configs) if progress is not None else configs
-    results = [reshil_envs.run_episode(env, act, operator=human, config=c) for c in iterator]
+    results, videos = [], []
+    if video is not None:
+        files.check_output_folder(video)
+    for index, config in enumerate(iterator):
+        filmer = reshil_video.Filmer(env) if video is not None and index < video_episodes \
+            else None
+        observe = None if filmer is None else (lambda why: filmer.capture(operator=why))
+        result = reshil_envs.run_episode(env, act, operator=human, config=config,
+                                         observe=observe)
+        results.append(result)
+        if filmer is not None:
+            reason = "" if result.success else reshil_video.failure_reason(env)
+            videos.append(str(reshil_video.write_mp4(
+                filmer.finish(success=result.success, reason=reason),
+                pathlib.Path(video) / reshil_video.film_name(index, result.success, reason))))
     env.close()
-    return summarise(results, task=task, policy=policy, operator=operator, seed=seed)
+    summary = summarise(results, task=task, policy=policy, operator=operator, seed=seed)
+    return {**summary, "videos": videos} if video is not None else summary
 
 
 def render_scene(task: str, *, seed: int, out, size: int = 256) -> dict:
     """Writes one PNG per camera (``overview`` and those of ``obs="pixels"``) at reset and
     at the end of an expert episode from the first evaluation configuration of ``seed``,
     drawn at MuJoCo's default tessellation; returns the episode's outcome and the paths."""
-    import pathlib
 
     from matplotlib import image
     from reshil_envs.arena import PICTURE_QUALITY
@@ -149,7 +170,9 @@ def collect_demonstrations(task: str, *, episodes: int, seed: int,
     Initial configurations come from ``reshil_envs.demonstration_configs(seed)``, apart from
     the evaluation configurations. Failed attempts are discarded (and counted).
     Returns numpy arrays (``observation``, ``action``, ``reward``, ``next_observation``,
-    ``terminated``, ``episode``, ``step``) and the run's facts for the metadata.
+    ``terminated``, ``episode``, ``step``) and the run's facts for the metadata
+    (``episode_attempts``: the attempt each kept episode was, which names its initial
+    configuration in ``demonstration_configs(seed)``).
     ``progress(successes, attempts)`` is called after every attempt.
     """
     if episodes < 1:
@@ -162,6 +185,7 @@ def collect_demonstrations(task: str, *, episodes: int, seed: int,
     configs = reshil_envs.demonstration_configs(env, seed)
     columns = collections.defaultdict(list)
     attempts = successes = 0
+    starts = []  # each kept episode's attempt: its configuration in the stream
     while successes < episodes:
         if attempts >= max_attempts:
             raise RuntimeError(f"only {successes} of {episodes} demonstrations succeeded in "
@@ -185,13 +209,14 @@ def collect_demonstrations(task: str, *, episodes: int, seed: int,
             columns["terminated"].extend([False] * (steps - 1) + [True])
             columns["episode"].extend([successes] * steps)
             columns["step"].extend(range(steps))
+            starts.append(attempts - 1)
             successes += 1
         if progress is not None:
             progress(successes, attempts)
     env.close()
     arrays = {name: np.asarray(values) for name, values in columns.items()}
     return {"arrays": arrays, "observation_keys": keys, "attempts": attempts,
-            "settings": dataclasses.asdict(settings)}
+            "episode_attempts": starts, "settings": dataclasses.asdict(settings)}
 
 
 def summarise(results: list, **context) -> dict:

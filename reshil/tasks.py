@@ -158,6 +158,22 @@ def composer_env_of(env) -> reshil_envs.Environment:
     return base._env
 
 
+def is_task_env(env) -> bool:
+    """Whether ``env`` is a (transformed, or batched) env of reshil's tasks, whose
+    episodes can be filmed (``reshil.video``)."""
+    sub_envs = _sub_envs(env)
+    base = sub_envs[0] if sub_envs else env
+    base = base.base_env if isinstance(base, TransformedEnv) else base
+    return isinstance(base, ComposerEnv)
+
+
+def first_composer_env(env) -> reshil_envs.Environment:
+    """The composer environment of a ``make_env`` env, or of the first sub-env of a
+    ``make_batched_env`` env."""
+    sub_envs = _sub_envs(env)
+    return composer_env_of(sub_envs[0] if sub_envs else env)
+
+
 def demonstration_configs(env: reshil_envs.Environment, seed: int):
     """The endless stream of demonstration configurations of ``seed`` (apart from the
     evaluation configurations), for a ``load`` environment."""
@@ -354,6 +370,7 @@ class GymnasiumEnv(gymnasium.Env):
 
 __all__ = ["ACTION_DIM", "ComposerEnv", "GymnasiumEnv", "INFO_KEYS", "OBSERVATION_KEY", "SimulatedOperator",
            "check_task_name", "composer_env_of", "demonstration_configs", "evaluation_configs",
-           "evaluation_generators", "flatten_observation", "load", "make_batched_env",
+           "evaluation_generators", "first_composer_env", "flatten_observation", "is_task_env",
+           "load", "make_batched_env",
            "make_env", "observation_keys", "set_next_config", "set_next_configs",
            "task_names", "workspace"]

@@ -171,7 +171,7 @@ def record(task: str, kind: str, *, episodes: int, seed: int, out, overwrite: bo
     ticker = ticker or Ticker(CONTROL_HZ)
     configs = tasks.demonstration_configs(env, seed)
     columns = collections.defaultdict(list)
-    kept = []
+    kept, starts = [], []
 
     def keep(episode: dict) -> None:
         steps = len(episode["action"])
@@ -181,6 +181,7 @@ def record(task: str, kind: str, *, episodes: int, seed: int, out, overwrite: bo
         columns["episode"].extend([len(kept)] * steps)
         columns["step"].extend(range(steps))
         kept.append(steps)
+        starts.append(attempts)  # the attempt under way: its configuration in the stream
 
     attempts = 0
     try:
@@ -196,7 +197,7 @@ def record(task: str, kind: str, *, episodes: int, seed: int, out, overwrite: bo
     data = demos.build_dataset({name: np.asarray(values) for name, values in columns.items()})
     metadata = {
         "schema": demos.SCHEMA, "task": task, "seed": seed, "episodes": episodes,
-        "transitions": data.shape[0], "attempts": attempts,
+        "transitions": data.shape[0], "attempts": attempts, "episode_attempts": starts,
         "observation_keys": tasks.observation_keys(env),
         "observation_dim": int(data["observation"].shape[-1]),
         "action_dim": int(data["action"].shape[-1]), "control_hz": tasks.CONTROL_HZ,

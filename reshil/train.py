@@ -14,6 +14,7 @@ What is trained and how it is wired (env, base policy, actor, loss) is a recipe'
 from __future__ import annotations
 
 import dataclasses
+import os
 import pathlib
 import random
 import time
@@ -29,7 +30,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from reshil import files, keys
 from reshil.buffers import PairedReplayBuffer
 from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
-from reshil.evaluation import evaluate_actor
+from reshil.evaluation import evaluate_actor, film_actor
 from reshil.learners import LOSS_TERMS, SACLearner, TD3Learner
 from reshil.report import percent
 from reshil.run_folder import (POLICY_FORMAT, STATE_FORMAT, RunFolder, drop_logged_after,
@@ -292,7 +293,8 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
         counters.window_episodes = counters.window_taken_over = 0
         counters.next_eval = counters.transitions + eval_every
         folder.write_metrics(rows)
-        folder.plot(rows, title=f"{recipe} ({config.task}, seed {config.seed})")
+        folder.plot(rows, title=f"{recipe} ({config.task}, seed {config.seed})",
+                    start_label=_start_label(setup, config))
         if logger is not None:
             log_row(logger, row)
         clock = time.perf_counter()
@@ -353,6 +355,10 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
     # The run is over: what the buffers' transforms hold back is final now.
     setup.buffers.flush()
     bar.close()
+    clock = time.perf_counter()
+    _film_final(setup, config, folder)
+    counters.evaluate_s += time.perf_counter() - clock
+    folder.write_timing(counters, time.perf_counter() - started)
     return rows
 
 
@@ -434,12 +440,39 @@ def _evaluate_frozen(setup: Setup, config: TrainConfig, folder: RunFolder, *, re
     rows = [{"transitions": t, "simulated_minutes": t / TRANSITIONS_PER_MINUTE,
              "wall_s": 0.0, "updates": 0, "episodes": 0, **result} for t in points]
     folder.write_metrics(rows)
-    folder.plot(rows, title=f"{recipe} ({config.task}, seed {config.seed})")
+    folder.plot(rows, title=f"{recipe} ({config.task}, seed {config.seed})",
+                start_label=_start_label(setup, config))
     if logger is not None:
         logger.log_hparams(hyperparameters(recipe, config))
         for row in rows:
             log_row(logger, row)
+    _film_final(setup, config, folder)
     return rows
+
+
+def _film_final(setup: Setup, config: TrainConfig, folder: RunFolder) -> None:
+    """The final policy on the first ``evaluation.videos`` evaluation episodes, filmed into
+    RUN_DIR/videos (replacing an earlier end's, as a resumed run's). A recipe on an env
+    that is not one of reshil's tasks has no cameras to film."""
+    from reshil import tasks
+
+    if not config.evaluation.videos or not tasks.is_task_env(setup.eval_env):
+        return
+    target = folder.path / "videos"
+    staging = files.staging_path(target)
+    files.remove(staging)
+    film_actor(setup, staging, episodes=config.evaluation.videos)
+    files.remove(target)
+    os.replace(staging, target)
+
+
+def _start_label(setup: Setup, config: TrainConfig) -> str:
+    """What the first evaluation is: a residual run with a zero-initialised residual
+    starts as its base alone, others as their untrained policy."""
+    demos = setup.policy_file.get("base_demonstrations")
+    if setup.policy_file.get("base_checkpoint") and config.networks.zero_init:
+        return f"the base alone (ACT-{demos})" if demos else "the base alone"
+    return "at the start of training"
 
 
 def _keep_base(setup: Setup, folder: RunFolder) -> None:

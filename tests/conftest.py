@@ -28,7 +28,8 @@ def tiny(tmp_path_factory):
     return [f"base.checkpoint={path}", "base.n_demos=2", f"base.cache={cache}",
             "budget_transitions_override=60", f"evaluation.every_minutes={30 / 420}",
             "evaluation.episodes=2", "learner.learning_starts=16", "networks.hidden_sizes=32,32",
-            "replay.batch_size=16", "learner.utd_ratio=1"]
+            "replay.batch_size=16", "learner.utd_ratio=1",
+            "evaluation.videos=0"]  # tests/test_video.py films a run's end
 
 
 @pytest.fixture(scope="module", params=PEG_TASKS)
