@@ -185,6 +185,12 @@ def evaluate_run(run_dir: str | pathlib.Path, *, task: str | None = None,
 
     check_state_dict(setup.actor, policy["actor"], policy_path)
     setup.actor.load_state_dict(policy["actor"])
+    if video is not None:
+        from reshil import tasks
+
+        if not tasks.is_task_env(setup.eval_env):  # before the evaluation's minutes
+            raise ValueError(f"{folder.path}'s recipe does not run one of reshil's tasks: "
+                             "its episodes have no cameras to film")
     result = {"recipe": saved["recipe"], "task": config.task,
               "episodes": config.evaluation.episodes, "transitions": policy.get("transitions"),
               **evaluate_actor(setup)}

@@ -33,7 +33,6 @@ names the imported columns with TorchRL's ``lerobot_columns_to_tensordict``.
 from __future__ import annotations
 
 import datetime
-import json
 import os
 import pathlib
 
@@ -81,7 +80,8 @@ def export_dataset(source: str | pathlib.Path, out: str | pathlib.Path, *,
     data, metadata = demos.load_dataset(source)
     fps = metadata["control_hz"]
     return _write(out, data.to_tensordict(), task=metadata["task"],
-                  fps=int(fps) if float(fps).is_integer() else fps, observation_keys=metadata["observation_keys"],
+                  fps=int(fps) if float(fps).is_integer() else fps,
+                  observation_keys=metadata["observation_keys"],
                   extra={}, overwrite=overwrite)
 
 
@@ -416,7 +416,7 @@ def import_dataset(source: str | pathlib.Path, out: str | pathlib.Path, *, task:
 def _transitions(frames: TensorDictBase, source) -> TensorDict:
     """The dataset's transitions: episodes renumbered 0.., frames in order, and what the
     LeRobot dataset did not hold filled in (see ``import_dataset``)."""
-    from reshil_envs.base import SUCCESS_REWARD
+    from reshil.tasks import SUCCESS_REWARD
 
     episode, step = frames.get("episode").reshape(-1), frames.get("step").reshape(-1)
     order = torch.as_tensor(np.lexsort((step.numpy(), episode.numpy())))

@@ -23,7 +23,8 @@ from __future__ import annotations
 from typing import Literal
 
 import reshil_envs  # first: it sets MUJOCO_GL=egl, which must precede importing dm_control
-from reshil_envs.base import ACTION_DIM, CONTROL_HZ, FailureReason, validate_action
+from reshil_envs.base import (ACTION_DIM, CONTROL_HZ, SUCCESS_REWARD, FailureReason,
+                              validate_action)
 
 import gymnasium  # noqa: E402
 import numpy as np  # noqa: E402
@@ -368,7 +369,8 @@ class GymnasiumEnv(gymnasium.Env):
             self._env = None
 
 
-__all__ = ["ACTION_DIM", "ComposerEnv", "GymnasiumEnv", "INFO_KEYS", "OBSERVATION_KEY", "SimulatedOperator",
+__all__ = ["ACTION_DIM", "SUCCESS_REWARD", "ComposerEnv", "GymnasiumEnv", "INFO_KEYS",
+           "OBSERVATION_KEY", "SimulatedOperator",
            "check_task_name", "composer_env_of", "demonstration_configs", "evaluation_configs",
            "evaluation_generators", "first_composer_env", "flatten_observation", "is_task_env",
            "load", "make_batched_env",

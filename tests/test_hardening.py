@@ -136,7 +136,19 @@ def test_no_loader_runs_a_pickle_payload(reseal, dataset, finished_run, tiny, tm
     if reseal:
         files.write_manifest(_checkpoint_dir(run))
     cases.append(["train", "--resume", run])
+    # The run's own copy of its demonstrations and of its base (what a resume and an
+    # evaluation rebuild from), and a folder without them whose config names bad demos.
+    run = _copy(finished_run, tmp_path, "run-base-demos")
+    files.remove(run / "base" / "demos")
+    shutil.copytree(bad_demos, run / "base" / "demos")
+    shutil.rmtree(run / "checkpoints")  # resumed from the start: it reads its demos
+    cases.append(["train", "--resume", run])
+    run = _copy(finished_run, tmp_path, "run-base-act")
+    torch.save({"format": "reshil-act-1", "payload": Payload(marker)}, run / "base" / "act.pt")
+    cases += [["train", "--resume", run],
+              ["eval", "--policy", f"run:{run}", "--episodes", "1", "--quiet"]]
     run = _copy(finished_run, tmp_path, "run-config")
+    files.remove(run / "base")  # as a folder written before runs kept their base
     saved = json.loads((run / "config.json").read_text())
     saved["config"]["base"]["demos"] = str(bad_demos)
     (run / "config.json").write_text(json.dumps(saved))

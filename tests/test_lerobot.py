@@ -14,7 +14,7 @@ pa = pytest.importorskip("pyarrow")  # the lerobot extra (installed by the dev e
 import pyarrow.parquet as pq  # noqa: E402
 
 from reshil import base_policy, cli, demos, lerobot, run_folder, task_tools  # noqa: E402
-from reshil_envs.base import SUCCESS_REWARD  # noqa: E402
+from reshil.tasks import SUCCESS_REWARD  # noqa: E402
 
 from conftest import TINY_ACT  # noqa: E402
 
