@@ -106,7 +106,7 @@ def export_interventions(run_dir: str | pathlib.Path, out: str | pathlib.Path, *
     if not info.get("rows"):
         raise ValueError(f"{folder.path}: the online buffer is empty")
     rows = files.load_memmap(online / "rows", what="online transitions").to_tensordict()
-    cursor = info["writer"]["_cursor"]
+    cursor = info.get("writer", {}).get("_cursor", info.get("cursor", 0))  # older: cursor
     if info["rows"] == config.replay.capacity and cursor:  # full: the oldest row is next
         rows = torch.cat([rows[cursor:], rows[:cursor]])
     if (rows.get(keys.STEPS_TO_NEXT_OBS) != 1).any():

@@ -136,9 +136,7 @@ def render_scene(task: str, *, seed: int, out, size: int = 256) -> dict:
     quality = env.physics.model.vis.quality  # before the first image builds the GL context
     for name, value in PICTURE_QUALITY.items():
         setattr(quality, name, value)
-    cameras = {"overview": "overview", **{
-        name: int(env.physics.bind(camera).element_id)
-        for name, camera in env.task.cameras.items()}}
+    cameras = reshil_video.camera_ids(env)
     paths = []
 
     def snapshot(moment: str) -> None:
