@@ -1,8 +1,9 @@
 """Updates per second of the Res-HIL learner: ``TD3BCResidualLoss`` (its two critics
 evaluated with ``torch.vmap``, TorchRL's default, or in a plain loop, ``deactivate_vmap``;
 Adam as torch's fused kernel, the ``learner.fused_adam=true`` default, or the per-tensor loop)
-against a plain-PyTorch update of the same networks and the same math, measured in one
-run.
+against a plain-PyTorch update of the same networks and the same math, and that update
+with its critics as one batched ensemble (the fastest eager form of it found here),
+measured in one run.
 
 One update = critic step (both critics, MSE, grad-norm clip 10), and every ``learner.policy_delay``
 updates an actor step (-Q1 + residual penalty + masked BC, clip 1) and a soft target update.
@@ -134,6 +135,76 @@ class PlainLearner:
                         p_target.lerp_(p, TAU)
 
 
+class EnsemblePlainLearner(PlainLearner):
+    """``PlainLearner``'s math with the two critics as one batched ensemble (a ``baddbmm``
+    per layer for both), gradient clipping on the foreach kernels and the target update
+    as one foreach lerp: how fast this update can go in eager PyTorch on this machine,
+    the reference a faster learner is measured against."""
+
+    def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__(observation_dim, action_dim, hidden)
+        dims = [observation_dim + action_dim, *hidden, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for index in range(len(dims) - 1):  # the plain critics' initial weights, stacked
+            layers = [critic[2 * index] for critic in self.critics]
+            self.weights.append(nn.Parameter(
+                torch.stack([layer.weight.detach().t() for layer in layers])))
+            self.biases.append(nn.Parameter(
+                torch.stack([layer.bias.detach() for layer in layers]).unsqueeze(1)))
+        self.critic_params = [*self.weights, *self.biases]
+        self.target_weights = [w.detach().clone() for w in self.weights]
+        self.target_biases = [b.detach().clone() for b in self.biases]
+        self.critic_opt = torch.optim.Adam(self.critic_params, lr=3e-4, fused=True)
+        self.actor_params = list(self.actor.parameters())
+        self.online = [*self.actor_params, *self.weights, *self.biases]
+        self.targets = [*self.actor_target.parameters(), *self.target_weights,
+                        *self.target_biases]
+
+    @staticmethod
+    def ensemble(weights, biases, x: torch.Tensor) -> torch.Tensor:
+        x = x.expand(weights[0].shape[0], *x.shape)
+        for index, (weight, bias) in enumerate(zip(weights, biases)):
+            x = torch.baddbmm(bias, x, weight)
+            if index < len(weights) - 1:
+                x = torch.relu(x)
+        return x
+
+    def update(self, batch: TensorDict, step: int) -> None:
+        o, a, base = batch["observation"], batch["action"], batch["action_base"]
+        nxt = batch["next"]
+        with torch.no_grad():
+            noise = (torch.randn_like(a) * NOISE).clamp(-NOISE_CLIP, NOISE_CLIP)
+            next_action = (nxt["action_base"] + self.residual(
+                self.actor_target, nxt["observation"], nxt["action_base"]) + noise).clamp(-1, 1)
+            next_q = self.ensemble(self.target_weights, self.target_biases,
+                                   torch.cat([nxt["observation"], next_action], -1)).amin(0)
+            target = nxt["reward_shaped"] + GAMMA * (1 - nxt["terminated"].float()) * next_q
+        q = self.ensemble(self.weights, self.biases, torch.cat([o, a], -1))
+        critic_loss = (q - target).pow(2).mean((1, 2)).sum()
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        nn.utils.clip_grad_norm_(self.critic_params, 10.0, foreach=True)
+        self.critic_opt.step()
+        if step % POLICY_DELAY == 0:
+            residual = self.residual(self.actor, o, base)
+            q1 = torch.cat([o, base + residual], -1)
+            for index, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+                q1 = torch.addmm(bias[0].detach(), q1, weight[0].detach())
+                if index < len(self.weights) - 1:
+                    q1 = torch.relu(q1)
+            human = batch["intervention"].squeeze(-1)
+            bc = ((residual - (batch["action_human"] - base)) ** 2).sum(-1)[human].mean()
+            actor_loss = (-q1.mean() + LAMBDA_RES * (residual ** 2).sum(-1).mean()
+                          + LAMBDA_BC * bc)
+            self.actor_opt.zero_grad()
+            actor_loss.backward()
+            nn.utils.clip_grad_norm_(self.actor_params, 1.0, foreach=True)
+            self.actor_opt.step()
+            with torch.no_grad():
+                torch._foreach_lerp_(self.targets, self.online, TAU)
+
+
 def rate(learner, batches: list, iterations: int) -> float:
     for step in range(20):  # warm-up
         learner.update(batches[step % len(batches)], step)
@@ -164,13 +235,15 @@ def main() -> None:
                             deactivate_vmap=True)
     unfused = TorchRLLearner(args.observation_dim, args.action_dim, hidden, fused_adam=False)
     plain = PlainLearner(args.observation_dim, args.action_dim, hidden)
-    ours, loops, singles, theirs = [], [], [], []
+    ensemble = EnsemblePlainLearner(args.observation_dim, args.action_dim, hidden)
+    ours, loops, singles, theirs, ensembles = [], [], [], [], []
     ratios, loop_ratios, fused_ratios = [], [], []
     for _ in range(args.repeats):  # interleaved: all see the same machine load
         ours.append(rate(torchrl, batches, args.iterations))
         loops.append(rate(looped, batches, args.iterations))
         singles.append(rate(unfused, batches, args.iterations))
         theirs.append(rate(plain, batches, args.iterations))
+        ensembles.append(rate(ensemble, batches, args.iterations))
         ratios.append(ours[-1] / theirs[-1])
         loop_ratios.append(loops[-1] / ours[-1])
         fused_ratios.append(ours[-1] / singles[-1])
@@ -178,6 +251,7 @@ def main() -> None:
               "torchrl_loop_updates_per_s": statistics.median(loops),
               "torchrl_unfused_adam_updates_per_s": statistics.median(singles),
               "plain_updates_per_s": statistics.median(theirs),
+              "plain_ensemble_updates_per_s": statistics.median(ensembles),
               "torchrl_over_plain": statistics.median(ratios),
               "loop_over_vmap": statistics.median(loop_ratios),
               "fused_over_unfused_adam": statistics.median(fused_ratios),
@@ -196,6 +270,8 @@ def main() -> None:
           f"{result['torchrl_unfused_adam_updates_per_s']:7.0f} updates/s (median)")
     print(f"  plain PyTorch                         "
           f"{result['plain_updates_per_s']:7.0f} updates/s (median)")
+    print(f"  plain PyTorch, critics as an ensemble "
+          f"{result['plain_ensemble_updates_per_s']:7.0f} updates/s (median)")
     print(f"  vmapped / plain                       {result['torchrl_over_plain']:7.2f}")
     print(f"  loop / vmapped                        {result['loop_over_vmap']:7.2f}")
     print(f"  fused / per-tensor Adam               {result['fused_over_unfused_adam']:7.2f}")

@@ -103,9 +103,24 @@ def test_a_two_run_grid_on_the_local_pool(tiny, tmp_path):  # noqa: F811
     _two_act_runs(tiny, tmp_path, workers=2)
 
 
-def test_a_two_run_grid_on_ray_local(tiny, tmp_path):  # noqa: F811
-    pytest.importorskip("ray", reason="ray is an optional extra: pip install 'reshil[ray]'")
-    _two_act_runs(tiny, tmp_path, workers=2, ray_address="local")
+def test_a_grid_on_a_local_ray_cluster_gives_the_pool_results(tiny, tmp_path):  # noqa: F811
+    """Two tiny Res-HIL runs through Ray (``--ray local``: a cluster started for them) and
+    through the process pool: the same metrics, wall clock aside (the dev extra installs
+    ray, so this runs in CI)."""
+    import ray  # noqa: F401  (the ray extra; a missing one fails here, it is not skipped)
+
+    runs = [paper_tables.Run("peg_in_hole_easy", "res_hil", seed) for seed in (0, 1)]
+    metrics = {}
+    for engine, kwargs in (("pool", {}), ("ray", {"ray_address": "local"})):
+        results = paper_tables.run_grid(runs, tmp_path / engine, tiny, workers=2,
+                                        progress=False, **kwargs)
+        assert [results[r]["returncode"] for r in runs] == [0, 0], [
+            r.log(tmp_path / engine).read_text() for r in runs]
+        metrics[engine] = [[{name: value for name, value in row.items() if name != "wall_s"}
+                            for row in RunFolder(r.folder(tmp_path / engine)).read_metrics()]
+                           for r in runs]
+    assert metrics["ray"] == metrics["pool"]
+    assert all(len(rows) == 3 for rows in metrics["pool"])
 
 
 def test_async_learning_compares_matching_evaluation_points(tmp_path):
