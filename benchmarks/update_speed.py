@@ -10,6 +10,7 @@ updates an actor step (-Q1 + residual penalty + masked BC, clip 1) and a soft ta
 
     python benchmarks/update_speed.py                 # 1 thread, batch 64, 256x256 MLPs
     python benchmarks/update_speed.py --iterations 2000 --repeats 5 --json
+    python benchmarks/update_speed.py --profile       # the matrix products' share
 """
 
 from __future__ import annotations
@@ -214,6 +215,26 @@ def rate(learner, batches: list, iterations: int) -> float:
     return iterations / (time.perf_counter() - start)
 
 
+MATRIX_PRODUCTS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
+
+
+def profile_products(learner, batches: list, updates: int = 200) -> None:
+    """Where an update's time goes: the matrix products' share, what no overhead cut can
+    take away."""
+    from torch.profiler import ProfilerActivity, profile
+
+    rate(learner, batches, 20)
+    with profile(activities=[ProfilerActivity.CPU]) as profiler:
+        for step in range(updates):
+            learner.update(batches[step % len(batches)], step)
+    events = profiler.key_averages()
+    total = sum(event.self_cpu_time_total for event in events)
+    products = sum(event.self_cpu_time_total for event in events
+                   if event.key in MATRIX_PRODUCTS)
+    print(f"{updates} updates under torch.profiler: {total / updates / 1000:.2f} ms each, of "
+          f"which matrix products {products / updates / 1000:.2f} ms ({products / total:.0%})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -225,11 +246,18 @@ def main() -> None:
     parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--profile", action="store_true",
+                        help="instead: 200 updates of the ensemble plain learner under "
+                             "torch.profiler, and the time per update in matrix products")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     hidden = tuple(args.hidden)
     batches = make_batches(32, args.batch, args.observation_dim, args.action_dim)
+    if args.profile:
+        profile_products(EnsemblePlainLearner(args.observation_dim, args.action_dim, hidden),
+                         batches)
+        return
     torchrl = TorchRLLearner(args.observation_dim, args.action_dim, hidden)
     looped = TorchRLLearner(args.observation_dim, args.action_dim, hidden,
                             deactivate_vmap=True)
