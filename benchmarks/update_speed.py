@@ -1,9 +1,9 @@
-"""Updates per second of the Res-HIL learner: ``TD3BCResidualLoss`` (its two critics
-evaluated with ``torch.vmap``, TorchRL's default, or in a plain loop, ``deactivate_vmap``;
-Adam as torch's fused kernel, the ``learner.fused_adam=true`` default, or the per-tensor loop)
-against a plain-PyTorch update of the same networks and the same math, and that update
-with its critics as one batched ensemble (the fastest eager form of it found here),
-measured in one run.
+"""Updates per second of the Res-HIL learner: ``TD3BCResidualLoss`` (its two critics run
+as one batched forward, ``CriticMLP.forward_ensemble``, the default; through TorchRL's
+vmapped call, as ``TD3Loss`` runs them; or in a plain loop, ``deactivate_vmap``; Adam as torch's fused kernel, the ``learner.fused_adam=true`` default,
+or the per-tensor loop) against a plain-PyTorch update of the same networks and the same
+math, and that update with its critics as one batched ensemble (the fastest eager form of
+it found here), measured in one run.
 
 One update = critic step (both critics, MSE, grad-norm clip 10), and every ``learner.policy_delay``
 updates an actor step (-Q1 + residual penalty + masked BC, clip 1) and a soft target update.
@@ -52,13 +52,22 @@ def make_batches(count: int, batch: int, observation_dim: int, action_dim: int) 
 
 
 class TorchRLLearner:
+    """``TD3BCResidualLoss`` with TD3's update schedule; ``torch_vmap``: its critics through
+    TorchRL's own vmapped call (what ``TD3Loss`` does) instead of one batched forward."""
+
     def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...], *,
-                 deactivate_vmap: bool = False, fused_adam: bool = True) -> None:
+                 deactivate_vmap: bool = False, fused_adam: bool = True,
+                 torch_vmap: bool = False) -> None:
         self.loss = TD3BCResidualLoss.res_hil(
             make_residual_actor(observation_dim, action_dim, hidden=hidden),
             make_critic(observation_dim, action_dim, hidden=hidden), bounds=(-1.0, 1.0),
             gamma=GAMMA, lambda_res=LAMBDA_RES, lambda_bc=LAMBDA_BC,
             policy_noise=NOISE, noise_clip=NOISE_CLIP, deactivate_vmap=deactivate_vmap)
+        if torch_vmap:
+            from torchrl.objectives.utils import _vmap_func
+
+            self.loss._vmap_qvalue_network00 = _vmap_func(
+                self.loss.qvalue_network, randomness=self.loss.vmap_randomness)
         self.actor_params = list(self.loss.actor_network_params.values(True, True))
         self.critic_params = list(self.loss.qvalue_network_params.values(True, True))
         fused = fused_adam or None  # None: PyTorch's CPU default, the per-tensor loop
@@ -259,29 +268,34 @@ def main() -> None:
                          batches)
         return
     torchrl = TorchRLLearner(args.observation_dim, args.action_dim, hidden)
+    vmapped = TorchRLLearner(args.observation_dim, args.action_dim, hidden, torch_vmap=True)
     looped = TorchRLLearner(args.observation_dim, args.action_dim, hidden,
                             deactivate_vmap=True)
     unfused = TorchRLLearner(args.observation_dim, args.action_dim, hidden, fused_adam=False)
     plain = PlainLearner(args.observation_dim, args.action_dim, hidden)
     ensemble = EnsemblePlainLearner(args.observation_dim, args.action_dim, hidden)
-    ours, loops, singles, theirs, ensembles = [], [], [], [], []
-    ratios, loop_ratios, fused_ratios = [], [], []
+    ours, vmaps, loops, singles, theirs, ensembles = [], [], [], [], [], []
+    ratios, vmap_ratios, loop_ratios, fused_ratios = [], [], [], []
     for _ in range(args.repeats):  # interleaved: all see the same machine load
         ours.append(rate(torchrl, batches, args.iterations))
+        vmaps.append(rate(vmapped, batches, args.iterations))
         loops.append(rate(looped, batches, args.iterations))
         singles.append(rate(unfused, batches, args.iterations))
         theirs.append(rate(plain, batches, args.iterations))
         ensembles.append(rate(ensemble, batches, args.iterations))
         ratios.append(ours[-1] / theirs[-1])
+        vmap_ratios.append(ours[-1] / vmaps[-1])
         loop_ratios.append(loops[-1] / ours[-1])
         fused_ratios.append(ours[-1] / singles[-1])
     result = {"torchrl_updates_per_s": statistics.median(ours),
+              "torchrl_vmap_updates_per_s": statistics.median(vmaps),
               "torchrl_loop_updates_per_s": statistics.median(loops),
               "torchrl_unfused_adam_updates_per_s": statistics.median(singles),
               "plain_updates_per_s": statistics.median(theirs),
               "plain_ensemble_updates_per_s": statistics.median(ensembles),
               "torchrl_over_plain": statistics.median(ratios),
-              "loop_over_vmap": statistics.median(loop_ratios),
+              "batched_over_vmap": statistics.median(vmap_ratios),
+              "loop_over_batched": statistics.median(loop_ratios),
               "fused_over_unfused_adam": statistics.median(fused_ratios),
               "batch": args.batch, "hidden": list(hidden), "threads": args.threads,
               "iterations": args.iterations, "repeats": args.repeats}
@@ -290,8 +304,10 @@ def main() -> None:
         return
     print(f"batch {args.batch}, MLPs {hidden}, obs {args.observation_dim}, action "
           f"{args.action_dim}, {args.threads} thread(s), {args.repeats} x {args.iterations}")
-    print(f"  TD3BCResidualLoss, critics vmapped    "
+    print(f"  TD3BCResidualLoss, critics batched    "
           f"{result['torchrl_updates_per_s']:7.0f} updates/s (median)")
+    print(f"  TD3BCResidualLoss, TorchRL's vmap     "
+          f"{result['torchrl_vmap_updates_per_s']:7.0f} updates/s (median)")
     print(f"  TD3BCResidualLoss, critics in a loop  "
           f"{result['torchrl_loop_updates_per_s']:7.0f} updates/s (median)")
     print(f"  TD3BCResidualLoss, per-tensor Adam    "
@@ -300,8 +316,9 @@ def main() -> None:
           f"{result['plain_updates_per_s']:7.0f} updates/s (median)")
     print(f"  plain PyTorch, critics as an ensemble "
           f"{result['plain_ensemble_updates_per_s']:7.0f} updates/s (median)")
-    print(f"  vmapped / plain                       {result['torchrl_over_plain']:7.2f}")
-    print(f"  loop / vmapped                        {result['loop_over_vmap']:7.2f}")
+    print(f"  batched / plain                       {result['torchrl_over_plain']:7.2f}")
+    print(f"  batched / TorchRL's vmap              {result['batched_over_vmap']:7.2f}")
+    print(f"  loop / batched                        {result['loop_over_batched']:7.2f}")
     print(f"  fused / per-tensor Adam               {result['fused_over_unfused_adam']:7.2f}")
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torchrl.objectives import SACLoss, TD3Loss, ValueEstimators
 
@@ -46,6 +46,23 @@ class _AddBase(TensorDictModuleBase):
             tensordict.set(self.residual_key, residual)
         tensordict.set(self.action_key, residual if base is None else base + residual)
         return tensordict
+
+
+class _EnsembleCritics:
+    """TorchRL's vmapped critic call (``TD3Loss._vmap_qvalue_network00``: a TensorDict of
+    inputs ``[E, *batch]`` and the E critics' stacked parameters in, the TensorDict with the
+    value out) as one batched forward of a critic that has ``forward_ensemble``
+    (``reshil.networks.CriticMLP``): the same products, about a tenth faster an update
+    (``benchmarks/update_speed.py``)."""
+
+    def __init__(self, network: TensorDictModule) -> None:
+        self.network = network
+
+    def __call__(self, tensordict: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
+        inputs = [tensordict.get(key) for key in self.network.in_keys]
+        value = self.network.module.forward_ensemble(params.get("module"), *inputs)
+        return TensorDict({self.network.out_keys[0]: value},
+                          batch_size=tensordict.batch_size)
 
 
 class TD3BCResidualLoss(TD3Loss):
@@ -186,6 +203,15 @@ class TD3BCResidualLoss(TD3Loss):
         loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
         return loss
 
+    def _make_vmap(self) -> None:
+        super()._make_vmap()
+        # Critics that can run as one batched module do (``deactivate_vmap``: the loop the
+        # caller asked for, as TD3Loss).
+        critic = getattr(self.qvalue_network, "module", None)
+        if not self.deactivate_vmap and getattr(critic, "supports_ensemble", False) and \
+                len(self.qvalue_network.out_keys) == 1:
+            self._vmap_qvalue_network00 = _EnsembleCritics(self.qvalue_network)
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         super()._forward_value_estimator_keys(**kwargs)
         if hasattr(self, "actor_network"):  # keep the residual -> executed step on the keys
@@ -227,10 +253,16 @@ class TD3BCResidualLoss(TD3Loss):
         # see anything outside the bounds, so the actor must not climb Q out there.
         rows.set(k.action, torch.clamp(rows.get(k.action), self.min_action, self.max_action))
         # Only the first critic enters the actor's loss: run it alone (TD3Loss runs both).
-        with self._cached_detach_qvalue_network_params[0].to_module(
-                self.qvalue_network, preserve_module_state=False):
-            q1 = self.qvalue_network(rows.select(*self.qvalue_network.in_keys, strict=False))
-        q1 = q1.get(k.state_action_value).squeeze(-1)
+        critics = self._vmap_qvalue_network00
+        first = self._cached_detach_qvalue_network_params
+        if isinstance(critics, _EnsembleCritics):  # an ensemble of one
+            q1 = critics(rows.select(*self.qvalue_network.in_keys, strict=False).unsqueeze(0),
+                         first[:1]).get(k.state_action_value)[0]
+        else:
+            with first[0].to_module(self.qvalue_network, preserve_module_state=False):
+                q1 = self.qvalue_network(rows.select(*self.qvalue_network.in_keys,
+                                                     strict=False)).get(k.state_action_value)
+        q1 = q1.squeeze(-1)
         residual = rows.get(k.action_residual)
         loss_rl = self._reduce_loss(-q1, tensordict=tensordict, weights=weights)
         loss_residual = self._reduce_loss(residual_penalties(residual),

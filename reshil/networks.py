@@ -90,6 +90,34 @@ class CriticMLP(nn.Module):
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.mlp(self.normalise(observation), action)
 
+    @property
+    def supports_ensemble(self) -> bool:
+        """Whether ``forward_ensemble`` can run it: Linear layers and parameter-free
+        activations (not the LayerNorm variant)."""
+        return all(isinstance(layer, nn.Linear) or not any(True for _ in layer.parameters())
+                   for layer in self.mlp)
+
+    def forward_ensemble(self, params, observation: torch.Tensor,
+                         action: torch.Tensor) -> torch.Tensor:
+        """E critics at once: ``params`` holds each parameter and buffer of this module
+        stacked over a leading dimension E (TorchRL's layout for a loss's critics), the
+        inputs are ``[E, *batch, D]``; each layer is one batched matrix product for all E,
+        the computation ``torch.vmap`` of ``forward`` does, without vmap's Python around
+        it (``TD3BCResidualLoss`` uses it for its critics)."""
+        ensemble, *batch, _ = observation.shape
+        loc = params.get(("normalise", "loc")).unsqueeze(-2)
+        scale = params.get(("normalise", "scale")).unsqueeze(-2)
+        x = torch.cat([(observation.reshape(ensemble, -1, observation.shape[-1]) - loc) / scale,
+                       action.reshape(ensemble, -1, action.shape[-1])], -1)
+        for index, layer in enumerate(self.mlp):
+            if isinstance(layer, nn.Linear):
+                weight = params.get(("mlp", str(index), "weight"))
+                bias = params.get(("mlp", str(index), "bias"))
+                x = torch.baddbmm(bias.unsqueeze(-2), x, weight.transpose(-1, -2))
+            else:
+                x = layer(x)
+        return x.reshape(ensemble, *batch, x.shape[-1])
+
 
 def make_residual_actor(observation_dim: int, action_dim: int, *,
                         hidden: Sequence[int] = (256, 256), scale: float = 1.0,

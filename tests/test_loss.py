@@ -212,3 +212,42 @@ def test_soft_update_moves_the_targets():
 def test_loss_rejects_bad_weights(field, value):
     with pytest.raises(ValueError, match=field):
         _loss(**{field: value})
+
+
+@pytest.mark.parametrize("batch_dims", [(N,), (2, 3)])
+def test_the_critics_run_as_one_batched_module_with_vmaps_results(batch_dims):
+    """reshil's critics run as one batched forward (``forward_ensemble``) instead of
+    TorchRL's vmapped calls: the same losses, and gradients within float32 rounding of the
+    vmapped ones; a LayerNorm critic keeps TorchRL's vmap."""
+    from torchrl.objectives.utils import _vmap_func
+
+    from reshil.loss import _EnsembleCritics
+
+    batch = _batch().reshape(*batch_dims)
+    torch.manual_seed(0)
+    ours = _loss()
+    assert isinstance(ours._vmap_qvalue_network00, _EnsembleCritics)
+    vmapped = copy.deepcopy(ours)
+    vmapped._vmap_qvalue_network00 = _vmap_func(vmapped.qvalue_network,
+                                                randomness=vmapped.vmap_randomness)
+    results = []
+    for loss in (ours, vmapped):
+        torch.manual_seed(1)  # the target policy noise
+        value, _ = loss.value_loss(batch)
+        actor, _ = loss.actor_loss(batch)
+        (value + actor).backward()
+        grads = [p.grad.clone() for p in (*loss.qvalue_network_params.values(True, True),
+                                          *loss.actor_network_params.values(True, True))
+                 if p.grad is not None]
+        results.append((value.detach(), actor.detach(), grads))
+    (value, actor, grads), (value_v, actor_v, grads_v) = results
+    torch.testing.assert_close(value, value_v, rtol=1e-6, atol=0)
+    torch.testing.assert_close(actor, actor_v, rtol=1e-6, atol=0)
+    assert len(grads) == len(grads_v) > 0
+    for grad, grad_v in zip(grads, grads_v):
+        torch.testing.assert_close(grad, grad_v, rtol=1e-5, atol=1e-7)
+
+    layer_norm = TD3BCResidualLoss(make_residual_actor(OBS, ACT, hidden=(8,)),
+                                   make_critic(OBS, ACT, hidden=(8,), layer_norm=True),
+                                   bounds=(-1.0, 1.0))
+    assert not isinstance(layer_norm._vmap_qvalue_network00, _EnsembleCritics)
