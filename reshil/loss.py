@@ -93,7 +93,10 @@ class TD3BCResidualLoss(TD3Loss):
     ``loss_actor_bc`` (``state_action_value_actor`` is the first critic's, the only one
     the actor's loss reads), and writes ``td_error`` for a prioritized buffer; prioritized-replay
     weights (``priority_weight``) weigh every term. ``value_loss`` and ``actor_loss`` are
-    separate methods so the loop can delay the actor.
+    separate methods so the loop can delay the actor. reshil's critics
+    (``reshil.networks.make_critic`` without LayerNorm) run as one batched forward
+    (``CriticMLP.forward_ensemble``) where ``TD3Loss`` vmaps a functional call: the same
+    losses, faster; any other critic goes through TorchRL's vmap, as in ``TD3Loss``.
 
     Res-HIL's settings (the MSE critic loss, the shaped reward, the paper's discount) are
     ``TD3BCResidualLoss.res_hil(actor, critic, bounds=...)``. ``docs/loss.md`` swaps it into
