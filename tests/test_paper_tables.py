@@ -8,8 +8,6 @@ import json
 import pathlib
 import sys
 
-import pytest
-
 from reshil.config import TrainConfig
 from reshil.run_folder import RunFolder
 
