@@ -4,8 +4,13 @@ demonstrations in the stored layout."""
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
+import json
 import pathlib
+import time
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 
@@ -14,41 +19,151 @@ from typing import Callable
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, TransformedEnv
 
+import reshil
 from reshil import base_policy, demos, keys, tasks
 from reshil.buffers import label_demonstrations
 from reshil.config import CONTROL_HZ, ACTConfig, TrainConfig
+from reshil.settings import EncoderConfig
 from reshil.realtime import RealTimePacing
 from reshil.storing import STORED_KEYS
 from reshil.transforms import InterventionTransform, ResidualActionTransform, TransitionCounter
 
 
-def cache_cell(cache: str | pathlib.Path, task: str, n_demos: int, seed: int) -> pathlib.Path:
+# ----------------------------------------------------------------- the visual encoder
+
+ENCODER_FILE = "encoder.pt"
+
+
+def default_encoder(settings: EncoderConfig, image_size: int, *, progress: bool = True
+                    ) -> pathlib.Path:
+    """The default encoder's file for ``image_size`` images: pretrained once (renders of
+    every task's scenes, ``task_tools.scene_views``; ``encoder.pretrain_contrastive``) and
+    cached under ``settings.cache`` in a cell named by everything that changes its
+    weights: the settings, the image size, the tasks, the thread count and the library
+    versions."""
+    from reshil import encoder
+
+    recipe = {"format": encoder.ENCODER_FORMAT, "image_size": image_size,
+              "tasks": tasks.task_names(), "libraries": reshil.library_versions(),
+              **{key: value for key, value in dataclasses.asdict(settings).items()
+                 if key not in ("weights", "cache")}}
+    key = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
+    path = pathlib.Path(settings.cache) / f"resnet10-{image_size}px-{key}" / ENCODER_FILE
+    if path.is_file():
+        return path
+    return _make_default_encoder(path, settings, image_size, recipe, progress=progress)
+
+
+def _make_default_encoder(path: pathlib.Path, settings: EncoderConfig, image_size: int,
+                          recipe: dict, *, progress: bool) -> pathlib.Path:
+    from reshil import encoder, files, task_tools
+
+    started = time.perf_counter()
+    names = tasks.task_names()
+    bar = _bar(len(names) * settings.episodes_per_task, "render scenes for the encoder",
+               "episode", progress)
+    pairs = np.concatenate([task_tools.scene_views(
+        name, episodes=settings.episodes_per_task, snapshots=settings.snapshots,
+        seed=settings.seed, image_size=image_size, progress=lambda: bar.update(1))
+        for name in names])
+    bar.close()
+    rendered_s = time.perf_counter() - started
+    bar = _bar(settings.iterations, "pretrain the encoder", "it", progress)
+    before = torch.get_num_threads()
+    torch.set_num_threads(settings.threads)
+    try:
+        made = encoder.pretrain_contrastive(torch.from_numpy(pairs), settings,
+                                            progress=lambda iteration, loss: bar.update(1))
+    finally:
+        torch.set_num_threads(before)
+        bar.close()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    files.atomic_write_json(path.parent / "recipe.json", recipe)
+    return encoder.save_encoder(path, made, recipe=recipe, pairs=int(pairs.shape[0]),
+                                render_s=round(rendered_s, 1),
+                                pretrain_s=round(time.perf_counter() - started - rendered_s,
+                                                 1))
+
+
+def encoder_file(config: TrainConfig, *, progress: bool = True) -> pathlib.Path | None:
+    """The run's encoder weights: ``encoder.weights``, or the default encoder (made once);
+    None with state observations."""
+    if config.obs == "state":
+        return None
+    if config.encoder.weights:
+        return pathlib.Path(config.encoder.weights)
+    return default_encoder(config.encoder, config.image_size, progress=progress)
+
+
+@functools.lru_cache(maxsize=4)
+def _loaded_encoder(path: str, modified_ns: int):
+    from reshil.encoder import load_encoder
+
+    return load_encoder(path)
+
+
+def load_encoder(path: pathlib.Path | None):
+    """The frozen encoder of ``path`` (None: None), read once per process and shared by
+    the envs that encode with it (it holds no state)."""
+    if path is None:
+        return None
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no encoder weights at {path}")
+    return _loaded_encoder(str(path.resolve()), path.stat().st_mtime_ns)
+
+
+def observation_of(config: TrainConfig, *, progress: bool = True) -> dict:
+    """What the run's observations are (``demos.observation_facts``): the facts that
+    datasets and base policies made for it must match."""
+    encoder = load_encoder(encoder_file(config, progress=progress))
+    return demos.observation_facts(config.obs, config.image_size,
+                                   None if encoder is None else encoder.fingerprint())
+
+
+# ------------------------------------------------------------------ base and demos
+
+def cache_cell(cache: str | pathlib.Path, task: str, n_demos: int, seed: int,
+               observation: dict | None = None) -> pathlib.Path:
     """Where a made base policy lives: ``CACHE/TASK/{n}demos-seed{seed}/{demos,act.pt}``
-    (``benchmarks/base_policy.py`` uses the same cells)."""
-    return pathlib.Path(cache) / task / f"{n_demos}demos-seed{seed}"
+    for state observations, ``.../{n}demos-seed{seed}-pixels{size}-{encoder}`` for pixel
+    ones (``benchmarks/base_policy.py`` uses the same cells)."""
+    name = f"{n_demos}demos-seed{seed}"
+    if observation is not None and observation["obs"] != "state":
+        name += f"-{observation['obs']}{observation['image_size']}-{observation['encoder']}"
+    return pathlib.Path(cache) / task / name
 
 
 def demonstrations(task: str, n_demos: int, seed: int, cache: str | pathlib.Path, *,
-                   progress: bool = True) -> pathlib.Path:
-    """The dataset of ``n_demos`` demonstrations of ``task`` for ``seed``, collected once."""
-    dataset = cache_cell(cache, task, n_demos, seed) / "demos"
+                   progress: bool = True, encoder: pathlib.Path | None = None,
+                   image_size: int = 84) -> pathlib.Path:
+    """The dataset of ``n_demos`` demonstrations of ``task`` for ``seed``, collected once:
+    state observations, or with an ``encoder`` file the pixel features it gives."""
+    module = load_encoder(encoder)
+    observation = demos.observation_facts("state" if module is None else "pixels",
+                                          image_size,
+                                          None if module is None else module.fingerprint())
+    dataset = cache_cell(cache, task, n_demos, seed, observation) / "demos"
     if not dataset.is_dir():
         bar = _bar(n_demos, f"demos {task}", "demo", progress)
         demos.collect(task, episodes=n_demos, seed=seed, out=dataset,
-                      progress=lambda successes, attempts: bar.update(successes - bar.n))
+                      progress=lambda successes, attempts: bar.update(successes - bar.n),
+                      image_size=image_size, encoder=module)
         bar.close()
     return dataset
 
 
 def base_checkpoint(task: str, n_demos: int, cache: str | pathlib.Path, act: ACTConfig, *,
-                    threads: int = 1, progress: bool = True) -> pathlib.Path:
+                    threads: int = 1, progress: bool = True,
+                    encoder: pathlib.Path | None = None, image_size: int = 84) -> pathlib.Path:
     """An ACT base policy pretrained with ``act`` (its seed picks the cell and the
     demonstrations) on ``threads`` torch threads on ``demonstrations(...)``, once, and
     cached. A cached base made with other settings, or another thread count (the weights
-    depend on it: matmul rounding), is refused: its cell is keyed by task, demonstrations
-    and seed only."""
-    cell = cache_cell(cache, task, n_demos, act.seed)
-    path = cell / "act.pt"
+    depend on it: matmul rounding), is refused: its cell is keyed by task, demonstrations,
+    seed and observations only."""
+    dataset = demonstrations(task, n_demos, act.seed, cache, progress=progress,
+                             encoder=encoder, image_size=image_size)
+    path = dataset.parent / "act.pt"
     if path.is_file():
         made = base_policy.load_checkpoint(path, task=task)
         wanted = dataclasses.asdict(act)
@@ -61,8 +176,7 @@ def base_checkpoint(task: str, n_demos: int, cache: str | pathlib.Path, act: ACT
             raise ValueError(f"{path} was pretrained with {', '.join(differ)}; use another "
                              "base.cache, or the settings it was made with")
         return path
-    data, metadata = demos.load_dataset(demonstrations(task, n_demos, act.seed, cache,
-                                                       progress=progress))
+    data, metadata = demos.load_dataset(dataset)
     bar = _bar(act.iterations, f"pretrain ACT on {n_demos} demos", "it", progress)
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -77,14 +191,18 @@ def base_checkpoint(task: str, n_demos: int, cache: str | pathlib.Path, act: ACT
 
 def demo_dataset(config: TrainConfig, *, progress: bool = True) -> pathlib.Path:
     """The run's demonstrations: ``config.base.demos`` (a dataset of the run's task, e.g.
-    teleoperated with ``reshil demos record``), or the scripted demonstrator's, cached."""
+    teleoperated with ``reshil demos record``, with the run's observations), or the
+    scripted demonstrator's, cached."""
     if not config.base.demos:
         return demonstrations(config.task, config.base.n_demos, config.seed, config.base.cache,
-                              progress=progress)
+                              progress=progress, encoder=encoder_file(config, progress=progress),
+                              image_size=config.image_size)
     _, metadata = demos.load_dataset(config.base.demos)  # clear errors for what is not one
     if metadata["task"] != config.task:
         raise ValueError(f"base.demos={config.base.demos} holds {metadata['task']} "
                          f"demonstrations, not {config.task}")
+    demos.check_observation(metadata, observation_of(config, progress=progress),
+                            f"base.demos={config.base.demos}")
     return pathlib.Path(config.base.demos)
 
 
@@ -94,7 +212,9 @@ def resolve_base(config: TrainConfig, *, progress: bool = True
     is checked before anything is collected or pretrained."""
     tasks.check_task_name(config.task)
     if config.base.checkpoint:
-        base_policy.load_checkpoint(config.base.checkpoint, task=config.task)
+        given = base_policy.load_checkpoint(config.base.checkpoint, task=config.task)
+        demos.check_observation(given, observation_of(config, progress=progress),
+                                f"base.checkpoint={config.base.checkpoint}")
     if config.base.checkpoint and config.act != ACTConfig():
         raise ValueError("act.* settings make a base policy, base.checkpoint gives one: set "
                          "one or the other")
@@ -108,7 +228,8 @@ def resolve_base(config: TrainConfig, *, progress: bool = True
         return pathlib.Path(config.base.checkpoint), dataset
     return base_checkpoint(config.task, config.base.n_demos, config.base.cache,
                            config.pretraining(), threads=config.base.pretrain_threads,
-                           progress=progress), dataset
+                           progress=progress, encoder=encoder_file(config, progress=progress),
+                           image_size=config.image_size), dataset
 
 
 def demo_transitions(dataset: pathlib.Path, base: TensorDictBase) -> TensorDictBase:
@@ -122,6 +243,15 @@ def demo_transitions(dataset: pathlib.Path, base: TensorDictBase) -> TensorDictB
     labelled.set(("next", keys.REWARD_SHAPED), labelled.get(("next", keys.REWARD)).clone())
     labelled.set(keys.STEPS_TO_NEXT_OBS, torch.ones(*labelled.shape, 1, dtype=torch.long))
     return labelled.select(*STORED_KEYS)
+
+
+def env_options(config: TrainConfig) -> dict:
+    """``tasks.make_env``'s observation arguments for the run: state, or the cameras at
+    ``image_size`` through the run's encoder (made first if it is the default)."""
+    if config.obs == "state":
+        return {}
+    return {"obs": "pixels", "image_size": config.image_size,
+            "encoder": load_encoder(encoder_file(config, progress=False))}
 
 
 def nobody(observation, proposed_action):
@@ -152,7 +282,7 @@ class CollectionEnv:
 
     def build(self):
         """(env, operator)."""
-        env = tasks.make_env(self.config.task, seed=self.config.seed)
+        env = tasks.make_env(self.config.task, seed=self.config.seed, **env_options(self.config))
         operator = make_operator(self.config, env)
         transforms = [InterventionTransform([operator]), ResidualActionTransform(self.make_base())]
         if self.config.is_realtime():  # last: its inverse (the wait) runs first
@@ -182,10 +312,11 @@ def evaluation_env(config: TrainConfig, make_base: Callable[..., TensorDictModul
     or one env when ``evaluation.batch`` is 1."""
     batch = min(config.evaluation.batch, config.evaluation.episodes)
     if batch == 1:
-        env = tasks.make_env(config.task, seed=config.evaluation.seed)
+        env = tasks.make_env(config.task, seed=config.evaluation.seed, **env_options(config))
     else:
         env = TransformedEnv(tasks.make_batched_env(config.task, batch,
-                                                    seed=config.evaluation.seed))
+                                                    seed=config.evaluation.seed,
+                                                    **env_options(config)))
     env.append_transform(ResidualActionTransform(make_base(num_envs=batch)))
     return env
 
@@ -243,6 +374,7 @@ def _bar(total: int, desc: str, unit: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit=unit, disable=not enabled)
 
 
-__all__ = ["CollectionEnv", "FrozenBase", "base_checkpoint", "cache_cell", "demo_dataset",
-           "demo_transitions", "demonstrations", "envs", "frozen_base", "make_operator",
-           "nobody", "resolve_base", "run_as_script"]
+__all__ = ["CollectionEnv", "FrozenBase", "base_checkpoint", "cache_cell", "default_encoder",
+           "demo_dataset", "demo_transitions", "demonstrations", "encoder_file", "env_options",
+           "envs", "frozen_base", "load_encoder", "make_operator", "nobody", "observation_of",
+           "resolve_base", "run_as_script"]

@@ -97,6 +97,8 @@ def pretrain(data: TensorDictBase, metadata: dict, config: ACTConfig = ACTConfig
             "observation_keys": list(metadata["observation_keys"]),
             "observation_dim": int(observation.shape[-1]), "action_dim": int(action.shape[-1]),
             "demonstrations": int(metadata["episodes"]), "config": dataclasses.asdict(config),
+            # what the observations are (state, or which encoder's pixel features)
+            "observation": dict(metadata.get("observation", {"obs": "state"})),
             # the weights depend on the thread count too (matmul rounding): record both
             "libraries": reshil.library_versions(), "torch_threads": torch.get_num_threads(),
             "stats": stats, "state_dict": model.state_dict()}

@@ -38,7 +38,8 @@ from typing import Any, Iterator, Literal
 # Light on purpose (no torch): `reshil train RECIPE --help` and `--print-config` read it.
 from reshil_envs.operator import OperatorSettings
 
-from reshil.settings import (ACTConfig, BaseConfig, CollectionConfig, EvaluationConfig,
+from reshil.settings import (ACTConfig, BaseConfig, CollectionConfig, EncoderConfig,
+                             EvaluationConfig,
                              LearnerConfig, NetworkConfig, ReplayConfig, SACConfig,
                              ShapingConfig, TD3Config, check_choices, check_fields, check_seed,
                              hints, scaled_iterations)
@@ -51,7 +52,8 @@ PERSON_OPERATORS = ("keyboard", "spacemouse", "gamepad")  # a person at a device
 PAPER_BUDGET_MINUTES = {"peg_in_hole_easy": 20.0}
 OTHER_TASKS_BUDGET_MINUTES = 45.0
 MAX_THREADS = 256  # torch threads; more only queue behind each other on any machine here
-PATH_KEYS = ("base.checkpoint", "base.demos", "base.cache")  # stored absolute in config.json
+PATH_KEYS = ("base.checkpoint", "base.demos", "base.cache", "encoder.weights",
+             "encoder.cache")  # stored absolute in config.json
 
 
 def paper_budget_minutes(task: str) -> float:
@@ -59,7 +61,7 @@ def paper_budget_minutes(task: str) -> float:
     return PAPER_BUDGET_MINUTES.get(task, OTHER_TASKS_BUDGET_MINUTES)
 
 
-SECTIONS = ("base", "act", "networks", "learner", "td3", "sac", "replay", "shaping",
+SECTIONS = ("base", "act", "encoder", "networks", "learner", "td3", "sac", "replay", "shaping",
             "collection", "evaluation", "sim_operator")
 
 
@@ -87,9 +89,17 @@ class TrainConfig:
     device: str = _field("auto", "learner device: auto (cuda when present), cpu or cuda")
     threads: int = _field(1, "torch threads (1: the env and the learner share the cores)",
                           "positive")
+    obs: Literal["state", "pixels"] = _field(
+        "state", "what the policies and critics observe: state (proprioception and the "
+                 "task's state estimates, which a robot gets only through perception: a "
+                 "privileged, fast mode) or pixels (proprioception and the cameras through "
+                 "the frozen encoder, as the paper's robot; the encoder section)")
+    image_size: int = _field(84, "obs=pixels: camera images are image_size x image_size",
+                             "positive")
 
     base: BaseConfig = BaseConfig()
     act: ACTConfig = ACTConfig()
+    encoder: EncoderConfig = EncoderConfig()
     networks: NetworkConfig = NetworkConfig()
     learner: LearnerConfig = LearnerConfig()
     td3: TD3Config = TD3Config()
@@ -110,6 +120,9 @@ class TrainConfig:
             object.__setattr__(self, "budget_minutes", paper_budget_minutes(self.task))
         check_fields(self)
         check_seed(self, "seed")
+        if not 16 <= self.image_size <= 480:
+            raise ValueError(f"image_size must be in [16, 480] (the offscreen buffer), got "
+                             f"{self.image_size}")
         if self.threads > MAX_THREADS:
             raise ValueError(f"threads must be <= {MAX_THREADS}, got {self.threads}")
         if self.device not in ("auto", "cpu") and not self.device.startswith("cuda"):

@@ -11,6 +11,7 @@ A dataset is a directory:
   LeRobot (``reshil.lerobot``) may hold camera frames too: ``images/CAM`` [N, H, W, 3]
   uint8.
 - ``metadata.json``: ``schema``, ``task``, ``seed``, ``episodes``, ``transitions``,
+  ``observation`` (``observation_facts``: state, or pixel features of which encoder),
   ``attempts``, ``observation_keys``, ``observation_dim``, ``action_dim``, ``control_hz``,
   ``demonstrator`` (its settings), ``reshil_version``, ``libraries`` (the versions of
   ``reshil.library_versions()``), ``created`` (UTC), and for a recorded dataset
@@ -37,7 +38,36 @@ from tensordict import TensorDict, TensorDictBase
 import reshil
 from reshil import files, keys
 
-SCHEMA = 1
+# 2: metadata.json says what the observations are (``observation``); a schema-1 dataset
+# (before pixel training) is read as what it is, state observations.
+SCHEMA = 2
+READABLE_SCHEMAS = (1, 2)
+STATE_OBSERVATION = {"obs": "state"}  # what a schema-1 dataset holds
+
+
+def observation_facts(obs: str, image_size: int | None = None,
+                      encoder_fingerprint: str | None = None) -> dict:
+    """metadata.json's ``observation``: ``{"obs": "state"}``, or for pixel training
+    ``{"obs": "pixels", "image_size": 84, "encoder": FINGERPRINT}`` (the features in the
+    observations are that encoder's)."""
+    if obs == "state":
+        return dict(STATE_OBSERVATION)
+    return {"obs": obs, "image_size": int(image_size), "encoder": encoder_fingerprint}
+
+
+def check_observation(metadata: dict, wanted: dict, path) -> None:
+    """Refuses a dataset whose observations are not ``wanted`` (``observation_facts``)."""
+    held = metadata.get("observation", STATE_OBSERVATION)
+    if held != wanted:
+        def name(facts: dict) -> str:
+            if facts.get("obs") == "state":
+                return "state observations"
+            return (f"{facts.get('obs')} observations at {facts.get('image_size')} px "
+                    f"through encoder {facts.get('encoder')}")
+
+        raise ValueError(f"{path} holds {name(held)}, the run needs {name(wanted)}: "
+                         "collect it again with the run's settings (a recorded dataset's "
+                         "episodes replay: `reshil demos show`)")
 
 
 def build_dataset(arrays: dict) -> TensorDict:
@@ -97,9 +127,15 @@ def _check_metadata(metadata, meta_file: pathlib.Path) -> dict:
     if not isinstance(metadata, dict):
         raise files.DataFileError(f"{meta_file} must hold a JSON object, got "
                                   f"{type(metadata).__name__}")
-    if metadata.get("schema") != SCHEMA:
+    if metadata.get("schema") not in READABLE_SCHEMAS:
         raise files.DataFileError(f"{meta_file}: dataset schema {metadata.get('schema')!r}; "
-                                  f"this version of reshil reads schema {SCHEMA}")
+                                  f"this version of reshil reads schemas "
+                                  f"{', '.join(map(str, READABLE_SCHEMAS))}")
+    observation = metadata.get("observation", STATE_OBSERVATION)
+    if metadata["schema"] >= 2 and (not isinstance(observation, dict) or
+                                    observation.get("obs") not in ("state", "pixels")):
+        raise files.DataFileError(f"{meta_file}: 'observation' must say obs: state or "
+                                  f"pixels, got {observation!r}")
     for name, kind in METADATA_TYPES.items():
         value = metadata.get(name)
         if not isinstance(value, kind) or isinstance(value, bool):
@@ -158,18 +194,26 @@ def load_dataset(path: str | pathlib.Path) -> tuple[TensorDictBase, dict]:
 
 
 def collect(task: str, *, episodes: int, seed: int, out: str | pathlib.Path,
-            overwrite: bool = False, progress: Callable[[int, int], None] | None = None
-            ) -> tuple[pathlib.Path, dict]:
-    """Records ``episodes`` demonstrations of ``task`` and writes them to ``out``."""
+            overwrite: bool = False, progress: Callable[[int, int], None] | None = None,
+            image_size: int = 84, encoder=None) -> tuple[pathlib.Path, dict]:
+    """Records ``episodes`` demonstrations of ``task`` and writes them to ``out``: with
+    state observations, or with an ``encoder`` (``reshil.encoder.ResNetEncoder``) the
+    pixel observations pixel training sees (proprioception and each camera's features at
+    ``image_size``)."""
     from reshil import task_tools, tasks
 
     tasks.check_task_name(task)
     out = check_output(out, overwrite=overwrite)  # fail before spending the time
-    run = task_tools.collect_demonstrations(task, episodes=episodes, seed=seed, progress=progress)
+    obs = "state" if encoder is None else "pixels"
+    run = task_tools.collect_demonstrations(task, episodes=episodes, seed=seed,
+                                            progress=progress, obs=obs,
+                                            image_size=image_size, encoder=encoder)
     data = build_dataset(run["arrays"])
     metadata = {
         "schema": SCHEMA, "task": task, "seed": seed, "episodes": episodes,
         "transitions": data.shape[0], "attempts": run["attempts"],
+        "observation": observation_facts(obs, image_size,
+                                         None if encoder is None else encoder.fingerprint()),
         "episode_attempts": run["episode_attempts"],
         "observation_keys": run["observation_keys"],
         "observation_dim": int(data[keys.OBSERVATION].shape[-1]),

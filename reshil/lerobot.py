@@ -403,6 +403,7 @@ def import_dataset(source: str | pathlib.Path, out: str | pathlib.Path, *, task:
     metadata = {
         "schema": demos.SCHEMA, "task": task, "seed": 0, "episodes": episodes,
         "transitions": data.shape[0], "attempts": episodes,
+        "observation": demos.observation_facts("state"),
         "observation_keys": observation_keys, "observation_dim": dim,
         "action_dim": tasks.ACTION_DIM, "control_hz": tasks.CONTROL_HZ,
         "demonstrator": {"kind": "lerobot", "source": str(pathlib.Path(source).resolve()),

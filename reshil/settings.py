@@ -322,10 +322,44 @@ class EvaluationConfig:
         check_seed(self, "seed")
 
 
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+    """The frozen visual encoder of ``obs=pixels`` (``reshil.encoder``): a ResNet state
+    dict of your own, or the project's default ResNet-10, pretrained once without labels
+    on renders of the tasks' scenes and cached (``reshil.encoder.pretrain_contrastive``)."""
+
+    weights: str = field(
+        "", "a ResNet-10/18/34 state dict (torchvision's or timm's layout, .pth or "
+            ".safetensors; e.g. ImageNet weights); empty: the default encoder, pretrained "
+            "once under encoder.cache")
+    cache: str = field("runs/encoder", "cache folder of the default encoder")
+    episodes_per_task: int = field(
+        40, "default encoder: demonstration episodes rendered per task (their "
+            "configurations, never the evaluation ones)", "positive")
+    snapshots: int = field(6, "default encoder: moments of each episode rendered, from "
+                              "every camera", "positive")
+    iterations: int = field(600, "default encoder: contrastive pretraining iterations",
+                            "positive")
+    batch_size: int = field(64, "default encoder: image pairs per iteration", "positive")
+    lr: float = field(1e-3, "default encoder: AdamW learning rate", "positive")
+    temperature: float = field(0.1, "default encoder: the contrastive loss's temperature",
+                               "positive")
+    threads: int = field(2, "default encoder: torch threads while pretraining (the "
+                            "weights depend on it: part of the cache key)", "positive")
+    seed: int = field(0, "default encoder: seeds the renders, the weights and the batches")
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        check_seed(self, "seed")
+        if self.batch_size < 2:
+            raise ValueError(f"batch_size must be >= 2 (a contrastive batch needs "
+                             f"negatives), got {self.batch_size}")
+
+
 # What sections a TrainConfig has, in the order --help shows them.
 
 
-__all__ = ["ACTConfig", "BaseConfig", "CollectionConfig", "EvaluationConfig", "LearnerConfig",
+__all__ = ["ACTConfig", "BaseConfig", "CollectionConfig", "EncoderConfig", "EvaluationConfig", "LearnerConfig",
            "NetworkConfig", "ReplayConfig", "SACConfig", "ShapingConfig", "TD3Config",
            "check_choices", "check_fields", "check_seed", "field", "hints",
            "scaled_iterations"]

@@ -20,7 +20,8 @@ from tensordict import TensorDict  # noqa: E402
 from reshil import files  # noqa: E402
 from reshil import video as reshil_video  # noqa: E402
 from reshil.tasks import (ACTION_DIM, flatten_observation, load,  # noqa: E402
-                          observation_keys)
+                          image_keys, observation_function, observation_keys,
+                          policy_observation_keys)
 
 
 PolicyName = Literal["expert", "random", "zero"]
@@ -162,7 +163,8 @@ def render_scene(task: str, *, seed: int, out, size: int = 256) -> dict:
 def collect_demonstrations(task: str, *, episodes: int, seed: int,
                            settings: reshil_envs.DemonstratorSettings | None = None,
                            max_attempts: int | None = None,
-                           progress: Callable[[int, int], None] | None = None) -> dict:
+                           progress: Callable[[int, int], None] | None = None,
+                           obs: str = "state", image_size: int = 84, encoder=None) -> dict:
     """Records ``episodes`` successful episodes of the human-like demonstrator.
 
     Initial configurations come from ``reshil_envs.demonstration_configs(seed)``, apart from
@@ -171,14 +173,17 @@ def collect_demonstrations(task: str, *, episodes: int, seed: int,
     ``terminated``, ``episode``, ``step``) and the run's facts for the metadata
     (``episode_attempts``: the attempt each kept episode was, which names its initial
     configuration in ``demonstration_configs(seed)``).
-    ``progress(successes, attempts)`` is called after every attempt.
+    ``progress(successes, attempts)`` is called after every attempt. With
+    ``obs="pixels"`` and an ``encoder``, the observations are what pixel training sees:
+    proprioception, then each camera's features (``reshil.tasks.observation_function``).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     settings = settings or reshil_envs.DemonstratorSettings()
     max_attempts = max_attempts or 5 * episodes
-    env = load(task, seed=seed)
-    keys = observation_keys(env)
+    env = load(task, seed=seed, obs=obs, image_size=image_size)
+    keys = policy_observation_keys(env, encoded=encoder is not None)
+    observe = observation_function(env, encoder)
     demonstrator = reshil_envs.Demonstrator(env, settings, seed=seed)
     configs = reshil_envs.demonstration_configs(env, seed)
     columns = collections.defaultdict(list)
@@ -194,11 +199,11 @@ def collect_demonstrations(task: str, *, episodes: int, seed: int,
         episode = collections.defaultdict(list)
         while not timestep.last():
             action = demonstrator()
-            episode["observation"].append(flatten_observation(timestep.observation, keys))
+            episode["observation"].append(observe(timestep.observation))
             episode["action"].append(action)
             timestep = env.step(action)
             episode["reward"].append(timestep.reward)
-            episode["next_observation"].append(flatten_observation(timestep.observation, keys))
+            episode["next_observation"].append(observe(timestep.observation))
         attempts += 1
         if env.task.success:
             steps = len(episode["action"])
@@ -215,6 +220,68 @@ def collect_demonstrations(task: str, *, episodes: int, seed: int,
     arrays = {name: np.asarray(values) for name, values in columns.items()}
     return {"arrays": arrays, "observation_keys": keys, "attempts": attempts,
             "episode_attempts": starts, "settings": dataclasses.asdict(settings)}
+
+
+def randomise_appearance(physics, random: np.random.RandomState) -> None:
+    """Draws new colours and lights into ``physics.model``: every geom's and material's
+    RGB scaled by a factor in [0.6, 1.4] and tinted per channel by up to +-0.1, each
+    light's diffuse and ambient intensity scaled by [0.5, 1.5] and its position moved by
+    up to 0.3 m. Geometry and cameras stay: what the encoder must see is unchanged."""
+    model = physics.model
+    for rgba in (model.geom_rgba, model.mat_rgba):
+        if len(rgba):
+            scale = random.uniform(0.6, 1.4, (len(rgba), 1))
+            tint = random.uniform(-0.1, 0.1, (len(rgba), 3))
+            rgba[:, :3] = np.clip(rgba[:, :3] * scale + tint, 0.0, 1.0)
+    if model.nlight:
+        model.light_diffuse[:] = np.clip(
+            model.light_diffuse * random.uniform(0.5, 1.5, (model.nlight, 1)), 0.0, 1.0)
+        model.light_ambient[:] = np.clip(
+            model.light_ambient * random.uniform(0.5, 1.5, (model.nlight, 1)), 0.0, 1.0)
+        model.light_pos[:] += random.uniform(-0.3, 0.3, (model.nlight, 3))
+
+
+def scene_views(task: str, *, episodes: int, snapshots: int, seed: int, image_size: int,
+                progress: Callable[[], None] | None = None) -> np.ndarray:
+    """Pairs of images of the same moment, for pretraining an encoder without labels:
+    ``[N, 2, H, W, 3]`` uint8, N = episodes x snapshots x cameras. Each moment is a step
+    of a demonstrator's episode (human-like: it wanders, pauses and corrects) from
+    ``demonstration_configs(seed)``, never an evaluation configuration; each of the
+    task's cameras renders it as the task shows it, then under ``randomise_appearance``.
+    ``progress()`` is called after every episode."""
+    env = load(task, seed=seed)
+    random = np.random.RandomState(seed)
+    demonstrator = reshil_envs.Demonstrator(env, seed=seed)
+    configs = reshil_envs.demonstration_configs(env, seed)
+    cameras = [int(env.physics.bind(c).element_id) for c in env.task.cameras.values()]
+    model = env.physics.model
+    appearance = {name: getattr(model, name).copy() for name in
+                  ("geom_rgba", "mat_rgba", "light_diffuse", "light_ambient", "light_pos")}
+    pairs = []
+    for _ in range(episodes):
+        env.task.set_next_initial_config(next(configs))
+        timestep = env.reset()
+        demonstrator.reset()
+        moments = []
+        while not timestep.last():
+            timestep = env.step(demonstrator())
+            moments.append(env.physics.get_state().copy())
+        chosen = sorted(random.choice(len(moments), min(snapshots, len(moments)),
+                                      replace=False))
+        for index in chosen:
+            with env.physics.reset_context():
+                env.physics.set_state(moments[index])
+            for camera in cameras:
+                plain = env.physics.render(image_size, image_size, camera_id=camera)
+                randomise_appearance(env.physics, random)
+                varied = env.physics.render(image_size, image_size, camera_id=camera)
+                for name, value in appearance.items():
+                    getattr(model, name)[:] = value
+                pairs.append(np.stack([plain, varied]))
+        if progress is not None:
+            progress()
+    env.close()
+    return np.stack(pairs)
 
 
 def summarise(results: list, **context) -> dict:

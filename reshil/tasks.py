@@ -20,7 +20,7 @@ entry of its own name.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Callable, Literal
 
 import reshil_envs  # first: it sets MUJOCO_GL=egl, which must precede importing dm_control
 from reshil_envs.base import (ACTION_DIM, CONTROL_HZ, SUCCESS_REWARD, FailureReason,
@@ -74,6 +74,36 @@ def observation_keys(env: composer.Environment) -> list[str]:
 def image_keys(env: composer.Environment) -> list[str]:
     """The camera images of a pixel environment (empty with state observations)."""
     return [key for key, spec in env.observation_spec().items() if spec.dtype == np.uint8]
+
+
+def policy_observation_keys(env: composer.Environment, *, encoded: bool) -> list[str]:
+    """The entries concatenated into ``"observation"``, in order: ``observation_keys``,
+    then with ``encoded`` (a pixel env behind an encoder) each camera's features."""
+    from reshil.encoder import feature_key
+
+    cameras = image_keys(env)
+    if encoded and not cameras:
+        raise ValueError("an encoder needs pixel observations (obs='pixels')")
+    return observation_keys(env) + ([feature_key(c) for c in cameras] if encoded else [])
+
+
+def observation_function(env: composer.Environment, encoder=None
+                         ) -> Callable[[dict], np.ndarray]:
+    """The flat observation ``make_env`` builds, from a raw env's observation dict: the
+    proprioception or state entries, then (with ``encoder``, on a pixel env) each camera's
+    features, encoded as ``EncodeImages`` does (the step's cameras as one batch)."""
+    keys, cameras = observation_keys(env), image_keys(env)
+    if encoder is None:
+        return lambda observation: flatten_observation(observation, keys)
+    policy_observation_keys(env, encoded=True)  # refuses a state env
+
+    def observe(observation: dict) -> np.ndarray:
+        images = torch.from_numpy(np.stack([observation[c] for c in cameras]))
+        with torch.no_grad():
+            features = encoder(images).numpy()
+        return np.concatenate([flatten_observation(observation, keys), features.reshape(-1)])
+
+    return observe
 
 
 def flatten_observation(observation: dict, keys: list[str]) -> np.ndarray:
@@ -131,24 +161,33 @@ def make_env(
     device: str | torch.device = "cpu",
     obs: str = "state",
     image_size: int | tuple[int, int] = 84,
+    encoder=None,
     **overrides,
 ) -> TransformedEnv:
     """A TorchRL environment for ``task``: float32 observations concatenated into
     ``"observation"`` (order: ``observation_keys``), a float32 6-D action in [-1, 1],
     ``"success"`` and ``"failure_reason"`` next to the observation. With
-    ``obs="pixels"``, the camera images too (uint8, ``image_size`` square or (H, W)).
+    ``obs="pixels"``, the camera images too (uint8, ``image_size`` square or (H, W));
+    with an ``encoder`` (``reshil.encoder.ResNetEncoder``) as well, each image is
+    replaced by its features at every step and ``"observation"`` is the proprioception
+    then every camera's features (``policy_observation_keys``), as pixel training uses.
 
     ``overrides`` replace fields of the task's settings (e.g. ``time_limit_s=20``).
     """
     raw = load(task, seed=seed, obs=obs, image_size=image_size, **overrides)
     keys = observation_keys(raw)
     base = ComposerEnv(raw, device=device)
-    return TransformedEnv(base, Compose(
-        DoubleToFloat(in_keys=[*keys, "reward"], in_keys_inv=["action"]),
-        # sort=False: CatTensors sorts keys by default; keep observation_keys' order, the one
-        # the gymnasium env and the demonstration datasets use.
-        CatTensors(in_keys=keys, out_key=OBSERVATION_KEY, sort=False),
-    ))
+    transforms = [DoubleToFloat(in_keys=[*keys, "reward"], in_keys_inv=["action"])]
+    if encoder is not None:
+        from reshil.encoder import EncodeImages
+
+        transforms.append(EncodeImages(encoder, image_keys(raw)))
+    # sort=False: CatTensors sorts keys by default; keep observation_keys' order, the one
+    # the gymnasium env and the demonstration datasets use.
+    transforms.append(CatTensors(in_keys=policy_observation_keys(raw, encoded=encoder
+                                                                 is not None),
+                                 out_key=OBSERVATION_KEY, sort=False))
+    return TransformedEnv(base, Compose(*transforms))
 
 
 def composer_env_of(env) -> reshil_envs.Environment:
@@ -374,5 +413,6 @@ __all__ = ["ACTION_DIM", "SUCCESS_REWARD", "ComposerEnv", "GymnasiumEnv", "INFO_
            "check_task_name", "composer_env_of", "demonstration_configs", "evaluation_configs",
            "evaluation_generators", "first_composer_env", "flatten_observation", "is_task_env",
            "load", "make_batched_env",
-           "make_env", "observation_keys", "set_next_config", "set_next_configs",
+           "make_env", "observation_function", "observation_keys", "policy_observation_keys",
+           "set_next_config", "set_next_configs",
            "task_names", "workspace"]

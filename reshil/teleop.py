@@ -198,6 +198,7 @@ def record(task: str, kind: str, *, episodes: int, seed: int, out, overwrite: bo
     metadata = {
         "schema": demos.SCHEMA, "task": task, "seed": seed, "episodes": episodes,
         "transitions": data.shape[0], "attempts": attempts, "episode_attempts": starts,
+        "observation": demos.observation_facts("state"),
         "observation_keys": tasks.observation_keys(env),
         "observation_dim": int(data["observation"].shape[-1]),
         "action_dim": int(data["action"].shape[-1]), "control_hz": tasks.CONTROL_HZ,

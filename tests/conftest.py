@@ -32,6 +32,43 @@ def tiny(tmp_path_factory):
             "evaluation.videos=0"]  # tests/test_video.py films a run's end
 
 
+TINY_IMAGE = 32  # px: pixel tests render and encode small images
+
+
+@pytest.fixture(scope="session")
+def tiny_encoder(tmp_path_factory):
+    """A seeded, untrained ResNet-10 written as a weights file (pixel tests check the
+    plumbing, not what the features are worth)."""
+    import torch
+
+    from reshil.encoder import ResNetEncoder, save_encoder
+
+    torch.manual_seed(0)
+    return save_encoder(tmp_path_factory.mktemp("encoder") / "encoder.pt",
+                        ResNetEncoder().freeze())
+
+
+@pytest.fixture(scope="session")
+def tiny_pixels(tmp_path_factory, tiny, tiny_encoder):
+    """``tiny``'s overrides for a pixel run (32 px, ``tiny_encoder``), with a tiny ACT
+    base pretrained on 2 pixel demonstrations of peg_in_hole_easy."""
+    from reshil.encoder import load_encoder
+    from reshil_recipes.common import cache_cell
+
+    cache = tmp_path_factory.mktemp("pixel-cache")
+    encoder = load_encoder(tiny_encoder)
+    facts = demos.observation_facts("pixels", TINY_IMAGE, encoder.fingerprint())
+    dataset = cache_cell(cache, "peg_in_hole_easy", 2, 0, facts) / "demos"
+    demos.collect("peg_in_hole_easy", episodes=2, seed=0, out=dataset, image_size=TINY_IMAGE,
+                  encoder=encoder)
+    data, metadata = demos.load_dataset(dataset)
+    path = base_policy.save_checkpoint(cache / "tiny_act.pt",
+                                       base_policy.pretrain(data, metadata, TINY_ACT))
+    kept = [item for item in tiny if not item.startswith(("base.checkpoint=", "base.cache="))]
+    return [*kept, f"base.checkpoint={path}", f"base.cache={cache}", "obs=pixels",
+            f"image_size={TINY_IMAGE}", f"encoder.weights={tiny_encoder}"]
+
+
 @pytest.fixture(scope="module", params=PEG_TASKS)
 def peg_env(request):
     env = reshil_envs.load(request.param, seed=0)
