@@ -5,6 +5,11 @@ mean over seeds, for each registered task.
     python benchmarks/base_policy.py --out runs/base_policy            # 3 seeds, all tasks
     python benchmarks/base_policy.py --tasks peg_in_hole_easy --seeds 0 --iterations-per-demo 25
     python benchmarks/base_policy.py --tasks cable_3cam --demos 20 --threads 1   # one row
+    python benchmarks/base_policy.py --obs pixels                     # from the cameras
+
+With ``--obs pixels`` the bases learn from proprioception and the cameras' features
+through the frozen encoder (``--encoder``: the default one, made once, or a weights file),
+as ``reshil train act obs=pixels`` makes them; their cells are the ones such runs reuse.
 
 Pretraining runs 100 iterations per demonstration by default (2000 for ACT-20, 10,000 for
 ACT-100): the same number of passes over the data.
@@ -34,8 +39,12 @@ PAPER = {  # the paper's Table II (final success, %)
 
 
 def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: int,
-            episodes: int) -> dict:
-    cell = cache_cell(out, task, n_demos, seed)  # the cells `reshil train` makes and reuses
+            episodes: int, encoder=None, image_size: int = 84) -> dict:
+    observation = demos.observation_facts(
+        "state" if encoder is None else "pixels", image_size,
+        None if encoder is None else encoder.fingerprint())
+    # the cells `reshil train` makes and reuses
+    cell = cache_cell(out, task, n_demos, seed, observation)
     result_file = cell / "result.json"
     if result_file.is_file():
         result = files.read_json(result_file, what="a cached ACT evaluation")
@@ -47,7 +56,8 @@ def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: i
     start = time.perf_counter()
     dataset = cell / "demos"
     if not dataset.is_dir():
-        demos.collect(task, episodes=n_demos, seed=seed, out=dataset)
+        demos.collect(task, episodes=n_demos, seed=seed, out=dataset, image_size=image_size,
+                      encoder=encoder)
     collected = time.perf_counter()
     checkpoint_path = cell / "act.pt"
     if not checkpoint_path.is_file():
@@ -56,8 +66,10 @@ def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: i
         base_policy.save_checkpoint(checkpoint_path,
                                     base_policy.pretrain(data, metadata, config))
     trained = time.perf_counter()
-    summary = task_tools.evaluate(task, f"base:{checkpoint_path}", episodes=episodes, seed=0)
+    summary = task_tools.evaluate(task, f"base:{checkpoint_path}", episodes=episodes, seed=0,
+                                  encoder=encoder)
     result = {**summary, "n_demos": n_demos, "train_seed": seed, "iterations": iterations,
+              "observation": observation,
               "libraries": reshil.library_versions(),
               "collect_s": collected - start, "pretrain_s": trained - collected,
               "eval_s": time.perf_counter() - trained}
@@ -80,7 +92,20 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--demos", type=int, nargs="+", choices=(20, 100), default=[20, 100],
                         help="which rows: ACT-20, ACT-100 or both (default: both)")
+    parser.add_argument("--obs", choices=("state", "pixels"), default="state",
+                        help="what the bases observe (default: state)")
+    parser.add_argument("--image-size", type=int, default=84, help="--obs pixels: image size")
+    parser.add_argument("--encoder", default="default",
+                        help="--obs pixels: default (the project's, made once under "
+                             "encoder.cache) or a ResNet weights file")
     args = parser.parse_args()
+    encoder = None
+    if args.obs == "pixels":
+        from reshil.encoder import load_encoder
+        from reshil_recipes.common import default_encoder
+
+        encoder = load_encoder(default_encoder(settings.EncoderConfig(), args.image_size)
+                               if args.encoder == "default" else args.encoder)
     torch.set_num_threads(args.threads)
     out = pathlib.Path(args.out)
     rows = {}
@@ -88,12 +113,15 @@ def main() -> None:
         label = f"ACT ({n_demos} demos)"
         for task in args.tasks:
             iterations = settings.scaled_iterations(n_demos, args.iterations_per_demo)
-            results = [run_one(task, n_demos, seed, out, iterations, args.episodes)
+            results = [run_one(task, n_demos, seed, out, iterations, args.episodes,
+                               encoder=encoder, image_size=args.image_size)
                        for seed in args.seeds]
             rates = [100 * r["success_rate"] for r in results]
             rows.setdefault(label, {})[task] = (statistics.mean(rates), min(rates), max(rates))
             print(f"{label} {task}: {rates} "
                   f"(pretrain {statistics.mean(r['pretrain_s'] for r in results):.0f} s)")
+    print(f"\nobservations: {args.obs}"
+          + (f" ({args.image_size} px, encoder {encoder.fingerprint()})" if encoder else ""))
     header = "| Method | " + " | ".join(args.tasks) + " |"
     print("\n" + header + "\n|" + "---|" * (len(args.tasks) + 1))
     for label, cells in rows.items():

@@ -6,6 +6,9 @@ composer env and the TorchRL env with its transforms, measured in one run, in fr
     python benchmarks/env_speed.py --tasks peg_in_hole_easy --obs pixels --one-core
     python benchmarks/env_speed.py --tasks peg_in_hole_hard --steps 3000 --json
 
+For pixels it also times the encoder on one step's images (every camera, one batch) and
+the pixel training env (render, encode, concatenate: what ``obs=pixels`` steps).
+
 ``--one-core`` pins the process to one CPU and the software renderer (llvmpipe) to one
 thread. For state observations it also times dm_control's ``physics.step()`` called once
 per physics step against one call for a whole control step: the cost that
@@ -53,8 +56,8 @@ def time_raw(task: str, obs: str, image_size: int, actions: np.ndarray,
 
 
 def time_torchrl(task: str, obs: str, image_size: int, actions: np.ndarray,
-                 episode_steps: int) -> float:
-    env = make_env(task, seed=0, obs=obs, image_size=image_size)
+                 episode_steps: int, encoder=None) -> float:
+    env = make_env(task, seed=0, obs=obs, image_size=image_size, encoder=encoder)
     actions = torch.as_tensor(actions, dtype=torch.float32)
     td = env.reset()
     start = time.perf_counter()
@@ -111,6 +114,22 @@ def time_render(task: str, image_size: int, images: int = 100) -> tuple[float, f
     return kept_ms, fresh_ms
 
 
+def time_encode(task: str, image_size: int, encoder, steps: int = 50) -> float:
+    """Milliseconds to encode one control step's images (every camera of the task, one
+    batch, as ``EncodeImages`` does)."""
+    env = load(task, seed=0, obs="pixels", image_size=image_size)
+    cameras = list(env.task.cameras)
+    observation = env.reset().observation
+    images = torch.from_numpy(np.stack([observation[c] for c in cameras]))
+    env.close()
+    with torch.no_grad():
+        encoder(images)  # the first call allocates
+        start = time.perf_counter()
+        for _ in range(steps):
+            encoder(images)
+    return (time.perf_counter() - start) / steps * 1e3
+
+
 def measure(task: str, obs: str, args: argparse.Namespace) -> dict:
     actions = free_motion_actions(args.steps)
     raw, wrapped, ratios = [], [], []
@@ -138,11 +157,29 @@ def measure(task: str, obs: str, args: argparse.Namespace) -> dict:
         kept_ms, fresh_ms = time_render(task, args.image_size)
         result["ms_per_image_kept_renderer"] = kept_ms
         result["ms_per_image_physics_render"] = fresh_ms
+        encoder = _encoder(args.encoder)
+        result["encoder"] = args.encoder
+        result["cameras"] = len(load(task).task.cameras)
+        result["encode_ms_per_step"] = time_encode(task, args.image_size, encoder)
+        # the pixel training env: render, encode, concatenate (what obs=pixels steps)
+        trained = [time_torchrl(task, obs, args.image_size, actions, args.episode_steps,
+                                encoder) for _ in range(max(1, args.repeats // 2))]
+        result["pixel_training_env_steps_per_s"] = statistics.median(trained)
+        result["pixel_training_env_ms_per_step"] = 1e3 / statistics.median(trained)
     if obs == "state":
         per_call, batched = time_physics_calls(task)
         result["physics_us_per_control_step_one_call_per_physics_step"] = per_call
         result["physics_us_per_control_step_one_call"] = batched
     return result
+
+
+def _encoder(spec: str):
+    from reshil.encoder import ResNetEncoder, load_encoder
+
+    if spec == "resnet10":
+        torch.manual_seed(0)
+        return ResNetEncoder().freeze()
+    return load_encoder(spec)
 
 
 def main() -> None:
@@ -154,6 +191,9 @@ def main() -> None:
                         choices=["state", "pixels"], help="observation modes (default: both)")
     parser.add_argument("--image-size", type=int, default=84,
                         help="pixel observations: image height and width (default: 84)")
+    parser.add_argument("--encoder", default="resnet10",
+                        help="pixels: the encoder timed in the pixel training env: resnet10 "
+                             "(untrained weights: the same cost) or a weights file")
     parser.add_argument("--steps", type=int, default=2000, help="control steps per repeat")
     parser.add_argument("--repeats", type=int, default=5, help="medians are over repeats")
     parser.add_argument("--episode-steps", type=int, default=100,
@@ -178,11 +218,14 @@ def main() -> None:
             else:
                 _print(result)
     if not args.json:
-        print("\n| task | obs | raw env steps/s | TorchRL env steps/s |\n|---|---|---|---|")
+        print("\n| task | obs | raw env steps/s | TorchRL env steps/s | encode ms/step | "
+              "pixel training env steps/s |\n|---|---|---|---|---|---|")
         for r in results:
             obs = r["obs"] + (f" {r['image_size']}x{r['image_size']}" if r["image_size"] else "")
+            pixel = (f"{r['encode_ms_per_step']:.1f} | {r['pixel_training_env_steps_per_s']:.0f}"
+                     if "encode_ms_per_step" in r else "- | -")
             print(f"| {r['task']} | {obs} | {r['raw_steps_per_s']:.0f} | "
-                  f"{r['torchrl_steps_per_s']:.0f} |")
+                  f"{r['torchrl_steps_per_s']:.0f} | {pixel} |")
 
 
 def _print(result: dict) -> None:
@@ -196,6 +239,11 @@ def _print(result: dict) -> None:
     print(f"  TorchRL env + transforms {result['torchrl_steps_per_s']:8.0f} steps/s (median)")
     print(f"  ratio TorchRL / raw      {result['torchrl_over_raw']:8.2f} "
           f"(+{result['torchrl_overhead_ms_per_step']:.2f} ms per step)")
+    if "encode_ms_per_step" in result:
+        print(f"  encode one step's {result['cameras']} images ({result['encoder']}): "
+              f"{result['encode_ms_per_step']:.1f} ms; pixel training env (render + "
+              f"encode): {result['pixel_training_env_steps_per_s']:.0f} steps/s, "
+              f"{result['pixel_training_env_ms_per_step']:.1f} ms per step")
     if "ms_per_image_kept_renderer" in result:
         print(f"  one wrist image: {result['ms_per_image_kept_renderer']:.2f} ms with the "
               f"renderer kept, {result['ms_per_image_physics_render']:.2f} ms through "

@@ -16,7 +16,9 @@ tasks of one CPU each; the OUT folder must then be on a filesystem every node se
 
 Budgets are ``reshil train``'s defaults, the paper's: 20 simulated minutes on
 peg-in-hole easy, 45 on the other tasks; the "after 10 minutes" table reads the evaluation
-at 10 minutes of the same runs. Key=value overrides after ``--`` go to every run.
+at 10 minutes of the same runs. Key=value overrides after ``--`` go to every run, e.g.
+``-- obs=pixels`` for the paper's camera observations; the tables say which mode their
+runs observed.
 """
 
 from __future__ import annotations
@@ -164,6 +166,23 @@ def load(out: pathlib.Path, tasks: list[str], methods: list[str],
                     found.setdefault((task, method), []).append(
                         RunFolder(run_dir).read_metrics())
     return found
+
+
+def observation_modes(out: pathlib.Path, tasks: list[str], methods: list[str],
+                      seeds: list[int]) -> str:
+    """What the finished runs observed, from their config.json: "state", or "pixels
+    (84 px, encoder ...)"; several modes joined if the grid mixes them."""
+    modes = set()
+    for task in tasks:
+        for method in methods:
+            for seed in seeds:
+                run_dir = Run(task, method, seed).folder(out)
+                if status(run_dir) == "done":
+                    config = TrainConfig.from_dict(RunFolder(run_dir).read_config()["config"])
+                    modes.add("state" if config.obs == "state" else
+                              f"pixels ({config.image_size} px, encoder "
+                              f"{config.encoder.weights or 'default'})")
+    return ", ".join(sorted(modes)) or "none finished"
 
 
 def at_minutes(rows: list[dict], minutes: float) -> dict | None:
@@ -380,6 +399,8 @@ def main(argv: list[str] | None = None) -> int:
         text = "\n\n".join(ablation_table(data, task, methods) for task in tasks)
     else:
         text = tables(data, tasks, methods)
+    text = (f"Observations: {observation_modes(out, tasks, methods, args.seeds)}.\n\n"
+            + text)
     (out / f"tables-{args.grid}.md").parent.mkdir(parents=True, exist_ok=True)
     files.atomic_write_text(out / f"tables-{args.grid}.md", text + "\n")
     paths = figures(data, tasks, methods, out / "figures" / args.grid)

@@ -3,6 +3,9 @@
 - peg_overview.png, peg_wrist_left.png: ``peg_in_hole_easy`` at the reset of the first
   evaluation configuration of seed 0, from the scene camera and the left wrist camera
   (``reshil render``);
+- policy_cameras.png: what a pixel policy sees on every task (``obs=pixels``, 84 x 84):
+  each camera of the task at the reset of the first evaluation configuration of seed 0 and
+  at the end of the expert's episode from it (``reshil render --size 84``), shown 2x;
 - video_frame.png: two frames of an evaluation video (``reshil eval --video``) of the
   random policy with the simulated operator on that configuration: one while the policy
   drives, one while the operator has taken over (framed in red).
@@ -38,6 +41,33 @@ def scene(out: pathlib.Path) -> list[pathlib.Path]:
     return written
 
 
+def policy_cameras(out: pathlib.Path, size: int = 84, zoom: int = 2) -> pathlib.Path:
+    from matplotlib import image
+    from PIL import Image
+
+    from reshil import files, task_tools, tasks
+
+    rows, width = [], 0
+    with tempfile.TemporaryDirectory() as folder:
+        for task in tasks.task_names():
+            where = pathlib.Path(folder) / task
+            task_tools.render_scene(task, seed=0, out=where, size=size)
+            cameras = list(tasks.load(task).task.cameras)
+            tiles = [image.imread(where / f"{camera}_{moment}.png")[..., :3]
+                     for moment in ("reset", "end") for camera in cameras]
+            rows.append(np.concatenate(tiles, axis=1))
+            width = max(width, rows[-1].shape[1])
+    padded = [np.pad(row, ((0, 4), (0, width - row.shape[1]), (0, 0)), constant_values=1.0)
+              for row in rows]
+    picture = (np.concatenate(padded, axis=0) * 255).astype(np.uint8)
+    picture = picture.repeat(zoom, axis=0).repeat(zoom, axis=1)
+    path = out / "policy_cameras.png"
+    staging = files.staging_path(path)
+    Image.fromarray(picture).save(staging, format="png")
+    staging.replace(path)
+    return path
+
+
 def video_frame(out: pathlib.Path) -> pathlib.Path:
     from PIL import Image
 
@@ -68,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for path in [*scene(out), video_frame(out)]:
+    for path in [*scene(out), policy_cameras(out), video_frame(out)]:
         print(path)
     return 0
 

@@ -30,7 +30,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     from reshil.networks import make_residual_actor
     from reshil.train import Setup
 
-    from .common import evaluation_env, frozen_base, resolve_base
+    from .common import encoder_files, evaluation_env, frozen_base, resolve_base
 
     base_path, dataset = resolve_base(config, progress=progress)
     base = base_policy.load_checkpoint(base_path)
@@ -45,7 +45,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
                                               config.evaluation.seed),
         set_configs=lambda configs: tasks.set_next_configs(eval_env, configs),
         learner=None, buffers=None, random_states={},
-        base_files={"checkpoint": base_path, "demos": dataset},
+        base_files={**encoder_files(config), "checkpoint": base_path, "demos": dataset},
         policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
                      "base_demonstrations": int(base["demonstrations"])})
 

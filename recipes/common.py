@@ -113,6 +113,13 @@ def load_encoder(path: pathlib.Path | None):
     return _loaded_encoder(str(path.resolve()), path.stat().st_mtime_ns)
 
 
+def encoder_files(config: TrainConfig) -> dict:
+    """``Setup.base_files``' entry for the run's encoder (a run folder keeps it): none
+    with state observations."""
+    path = encoder_file(config, progress=False)
+    return {} if path is None else {"encoder": path}
+
+
 def observation_of(config: TrainConfig, *, progress: bool = True) -> dict:
     """What the run's observations are (``demos.observation_facts``): the facts that
     datasets and base policies made for it must match."""
@@ -314,9 +321,9 @@ def evaluation_env(config: TrainConfig, make_base: Callable[..., TensorDictModul
     if batch == 1:
         env = tasks.make_env(config.task, seed=config.evaluation.seed, **env_options(config))
     else:
-        env = TransformedEnv(tasks.make_batched_env(config.task, batch,
-                                                    seed=config.evaluation.seed,
-                                                    **env_options(config)))
+        env = tasks.make_batched_env(config.task, batch, seed=config.evaluation.seed,
+                                     **env_options(config))
+        env = env if isinstance(env, TransformedEnv) else TransformedEnv(env)
     env.append_transform(ResidualActionTransform(make_base(num_envs=batch)))
     return env
 
@@ -375,6 +382,7 @@ def _bar(total: int, desc: str, unit: str, enabled: bool):
 
 
 __all__ = ["CollectionEnv", "FrozenBase", "base_checkpoint", "cache_cell", "default_encoder",
-           "demo_dataset", "demo_transitions", "demonstrations", "encoder_file", "env_options",
+           "demo_dataset", "demo_transitions", "demonstrations", "encoder_file", "encoder_files",
+           "env_options",
            "envs", "frozen_base", "load_encoder", "make_operator", "nobody", "observation_of",
            "resolve_base", "run_as_script"]

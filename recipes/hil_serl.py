@@ -54,7 +54,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     from reshil.storing import StoredLayout, on_extend
     from reshil.train import Setup
 
-    from .common import demo_dataset, demo_transitions, envs
+    from .common import demo_dataset, demo_transitions, encoder_files, envs
 
     action_dim = tasks.ACTION_DIM  # the tasks' relative Cartesian motion
     device = resolve_device(config.device)
@@ -97,7 +97,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     return Setup(
         **environments, policy=policy, actor=actor,
         learner=SACLearner(loss, config.learner), buffers=buffers, device=device,
-        base_files={"demos": dataset},
+        base_files={**encoder_files(config), "demos": dataset},
         policy_file={"task": config.task, "base_checkpoint": None, "actor_kind": "gaussian",
                      "base_demonstrations": None, "observation_dim": int(observation_dim),
                      "action_dim": action_dim, "hidden_sizes": list(networks.hidden_sizes)})

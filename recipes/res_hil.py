@@ -67,7 +67,8 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     from reshil.storing import StoredLayout, on_extend
     from reshil.train import Setup
 
-    from .common import FrozenBase, demo_transitions, envs, frozen_base, resolve_base
+    from .common import (FrozenBase, demo_transitions, encoder_files, envs, frozen_base,
+                         resolve_base)
 
     device = resolve_device(config.device)
     base_path, dataset = resolve_base(config, progress=progress)
@@ -109,7 +110,7 @@ def build(config: TrainConfig, *, progress: bool = True) -> Setup:
     return Setup(
         **environments, policy=exploration_policy(actor, config, action_dim), actor=actor,
         learner=TD3Learner(loss, config.learner), buffers=buffers, device=device,
-        base_files={"checkpoint": base_path, "demos": dataset},
+        base_files={**encoder_files(config), "checkpoint": base_path, "demos": dataset},
         policy_file={"task": config.task, "base_checkpoint": str(base_path.resolve()),
                      "base_demonstrations": int(base["demonstrations"]),
                      "observation_dim": int(observation_dim), "action_dim": int(action_dim),

@@ -51,9 +51,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         return tqdm(configs, desc=f"eval {args.task} {args.policy}", unit="episode",
                     disable=args.quiet, file=sys.stderr)
 
+    encoder = None
+    if args.encoder is not None:
+        from reshil.encoder import load_encoder
+
+        encoder = load_encoder(args.encoder)
     summary = task_tools.evaluate(args.task, args.policy, episodes=args.episodes,
                                   seed=args.seed, operator=args.operator, progress=progress,
-                                  video=args.video, video_episodes=args.video_episodes)
+                                  video=args.video, video_episodes=args.video_episodes,
+                                  encoder=encoder)
     if args.json:
         print(json.dumps(summary))
         return 0
@@ -97,6 +103,8 @@ def _eval_run(args: argparse.Namespace) -> int:
     if not args.policy.startswith("run:"):
         raise ValueError("give --task, or --policy run:RUN_DIR to evaluate a run in its own "
                          "recipe's evaluation env")
+    if args.encoder:
+        raise ValueError("--encoder is for a pixel base:CKPT; a run keeps its own encoder")
     if args.operator:
         raise ValueError("--operator joins expert, random, zero and base: policies; a run's "
                          "policy is evaluated as its training evaluated it, with no operator")
@@ -198,6 +206,33 @@ def _cmd_demos_show(args: argparse.Namespace) -> int:
     result = demos.film(args.path, args.episode, args.out)
     how = "replayed in the simulator" if result["replayed"] else "its camera frames"
     print(f"episode {result['episode']} ({result['steps']} steps, {how}): {result['path']}")
+    return 0
+
+
+def _cmd_demos_rerender(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from reshil import demos
+    from reshil.encoder import load_encoder
+    from reshil.settings import EncoderConfig
+
+    if not 16 <= args.image_size <= 480:
+        raise ValueError(f"--image-size must be in [16, 480], got {args.image_size}")
+    if args.encoder == "default":
+        from reshil_recipes.common import default_encoder
+
+        weights = default_encoder(EncoderConfig(), args.image_size, progress=not args.quiet)
+    else:
+        weights = args.encoder
+    _, metadata = demos.load_dataset(args.path)
+    bar = tqdm(total=metadata["episodes"], desc="re-render", unit="episode",
+               disable=args.quiet, file=sys.stderr)
+    path, renewed = demos.rerender(args.path, args.out, encoder=load_encoder(weights),
+                                   image_size=args.image_size, overwrite=args.overwrite,
+                                   progress=lambda done: bar.update(done - bar.n))
+    bar.close()
+    print(f"{renewed['episodes']} episodes re-rendered at {args.image_size} px through "
+          f"encoder {renewed['observation']['encoder']}: {path}")
     return 0
 
 
@@ -500,6 +535,10 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
                                   "operator's takeovers framed in red, the outcome at the end")
     eval_parser.add_argument("--video-episodes", type=_positive, default=3,
                              help="how many episodes --video films (default: 3)")
+    eval_parser.add_argument("--encoder", metavar="FILE",
+                             help="a pixel base's encoder weights (base:CKPT trained with "
+                                  "obs=pixels; its run folder keeps them as "
+                                  "base/encoder.pt)")
     eval_parser.add_argument("--quiet", action="store_true", help="no progress bar")
     eval_parser.set_defaults(func=_cmd_eval)
 
@@ -572,6 +611,26 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
                              help="episode number, from 0 (default: 0)")
     show_parser.add_argument("--out", required=True, help="MP4 file to write")
     show_parser.set_defaults(func=_cmd_demos_show)
+
+    rerender_parser = demos_commands.add_parser(
+        "rerender", help="a recorded state dataset as pixel training's observations",
+        description="Replay every episode of a recorded state dataset (collected or "
+                    "teleoperated with `demos record`) from its initial configuration with "
+                    "its recorded actions, and write a copy whose observations are what "
+                    "obs=pixels trains on: proprioception and the cameras' features through "
+                    "the encoder. Each episode must end as recorded. Use it as base.demos "
+                    "in a pixel run, with a base pretrained on it (`reshil pretrain`).")
+    rerender_parser.add_argument("path", help="state dataset directory")
+    rerender_parser.add_argument("--out", required=True, help="dataset directory to write")
+    rerender_parser.add_argument("--image-size", type=int, default=84,
+                                 help="camera images are this many pixels square (default: 84)")
+    rerender_parser.add_argument("--encoder", default="default",
+                                 help="default (the project's encoder, made once under "
+                                      "runs/encoder) or a ResNet weights file")
+    rerender_parser.add_argument("--overwrite", action="store_true",
+                                 help="replace --out if it holds a dataset")
+    rerender_parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    rerender_parser.set_defaults(func=_cmd_demos_rerender)
 
     export_parser = demos_commands.add_parser(
         "export-lerobot", help="write a dataset, or a run's takeover episodes, as a "

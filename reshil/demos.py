@@ -246,35 +246,109 @@ def film(path: str | pathlib.Path, episode: int, out: str | pathlib.Path, *,
                   for index in range(steps)]
         written = video.write_mp4(frames, out)
         return {"path": str(written), "episode": episode, "steps": steps, "replayed": False}
+    env = tasks.load(metadata["task"], seed=metadata["seed"])
+    filmer = video.Filmer(env, size=size, driver=_driver(metadata))
+    configs = _episode_configs(env, metadata, path)
+    for _ in range(episode):
+        next(configs)
+    _replay(env, next(configs), rows[keys.ACTION], path, episode,
+            observe=lambda timestep: filmer.capture())
+    reason = "" if env.task.success else video.failure_reason(env)
+    frames = filmer.finish(success=bool(env.task.success), reason=reason)
+    env.close()
+    written = video.write_mp4(frames, out)
+    return {"path": str(written), "episode": episode, "steps": steps, "replayed": True}
+
+
+def _episode_configs(env, metadata: dict, path):
+    """Each recorded episode's initial configuration, in episode order (from the
+    dataset's ``episode_attempts`` and ``demonstration_configs(seed)``)."""
+    from reshil import tasks
+
     starts = metadata.get("episode_attempts")
     if not isinstance(starts, list) or len(starts) != metadata["episodes"]:
         raise files.DataFileError(f"{path} does not record where each episode started "
                                   "(metadata.json: episode_attempts; datasets collected "
-                                  "before it was kept): collect it again to film it")
-    env = tasks.load(metadata["task"], seed=metadata["seed"])
-    configs = tasks.demonstration_configs(env, metadata["seed"])
-    for _ in range(int(starts[episode])):
-        next(configs)
-    env.task.set_next_initial_config(next(configs))
-    env.reset()
-    filmer = video.Filmer(env, size=size, driver=_driver(metadata))
-    filmer.capture()
-    for action in rows[keys.ACTION].double().numpy():
+                                  "before it was kept, and imported ones, do not): collect "
+                                  "it again to replay it")
+    stream, position = tasks.demonstration_configs(env, metadata["seed"]), 0
+    for attempt in starts:
+        for _ in range(int(attempt) - position):
+            next(stream)
+        position = int(attempt) + 1
+        yield next(stream)
+
+
+def _replay(env, config, actions: torch.Tensor, path, episode: int, *,
+            observe: Callable) -> None:
+    """Replays one recorded episode in the raw ``env`` from ``config`` with its
+    ``actions``, calling ``observe(timestep)`` after the reset and every step. It must end
+    as recorded (a success at the recorded length), or this raises."""
+    env.task.set_next_initial_config(config)
+    observe(env.reset())
+    for action in actions.double().numpy():
         timestep = env.step(action)
-        filmer.capture()
+        observe(timestep)
         if timestep.last():
             break
     replayed = {"success": bool(env.task.success), "steps": int(env.task.steps)}
-    reason = "" if env.task.success else video.failure_reason(env)
-    frames = filmer.finish(success=replayed["success"], reason=reason)
-    env.close()
-    if replayed != {"success": True, "steps": steps}:
+    if replayed != {"success": True, "steps": len(actions)}:
         raise RuntimeError(f"episode {episode} of {path} replays as a "
                            f"{'success' if replayed['success'] else 'failure'} in "
-                           f"{replayed['steps']} steps, recorded as a success in {steps}: "
-                           "the simulator or the task changed since it was recorded")
-    written = video.write_mp4(frames, out)
-    return {"path": str(written), "episode": episode, "steps": steps, "replayed": True}
+                           f"{replayed['steps']} steps, recorded as a success in "
+                           f"{len(actions)}: the simulator or the task changed since it was "
+                           "recorded")
+
+
+def rerender(path: str | pathlib.Path, out: str | pathlib.Path, *, encoder,
+             image_size: int = 84, overwrite: bool = False,
+             progress: Callable[[int], None] | None = None) -> tuple[pathlib.Path, dict]:
+    """A pixel-training copy of a recorded state dataset: every episode replayed from its
+    initial configuration with its recorded actions (each must end as recorded), its
+    observations now proprioception and the cameras' features through ``encoder`` at
+    ``image_size``. The actions, rewards and episodes are the recorded ones.
+    ``progress(episodes_done)`` is called after every episode."""
+    from reshil import tasks
+
+    data, metadata = load_dataset(path)
+    out = check_output(out, overwrite=overwrite)
+    if metadata.get("observation", STATE_OBSERVATION) != STATE_OBSERVATION:
+        raise ValueError(f"{path} does not hold state observations: nothing to re-render")
+    env = tasks.load(metadata["task"], seed=metadata["seed"], obs="pixels",
+                     image_size=image_size)
+    flatten = tasks.observation_function(env, encoder)
+    observations = []
+    for episode, config in enumerate(_episode_configs(env, metadata, path)):
+        rows = data[data["episode"] == episode]
+        seen = []
+        _replay(env, config, rows[keys.ACTION], path, episode,
+                observe=lambda timestep: seen.append(flatten(timestep.observation)))
+        observations.append(np.stack(seen))
+        if progress is not None:
+            progress(episode + 1)
+    env.close()
+    order = data["episode"].numpy()
+    columns = {name: data[name].numpy() for name in (keys.ACTION, "episode", "step")}
+    new = TensorDict({
+        keys.OBSERVATION: torch.as_tensor(np.concatenate([o[:-1] for o in observations]),
+                                          dtype=torch.float32),
+        keys.ACTION: torch.as_tensor(columns[keys.ACTION]),
+        "episode": torch.as_tensor(columns["episode"]),
+        "step": torch.as_tensor(columns["step"]),
+        "next": data["next"].exclude(keys.OBSERVATION).to_tensordict().update({
+            keys.OBSERVATION: torch.as_tensor(np.concatenate([o[1:] for o in observations]),
+                                              dtype=torch.float32)}),
+    }, batch_size=data.shape)
+    if not np.all(np.diff(order) >= 0):
+        raise files.DataFileError(f"{path}: rows are not in episode order")
+    renewed = {**metadata, "schema": SCHEMA,
+               "observation": observation_facts("pixels", image_size, encoder.fingerprint()),
+               "observation_keys": tasks.policy_observation_keys(env, encoded=True),
+               "observation_dim": int(new[keys.OBSERVATION].shape[-1]),
+               "rerendered_from": str(pathlib.Path(path).resolve()),
+               "created": datetime.datetime.now(datetime.timezone.utc).isoformat(
+                   timespec="seconds")}
+    return save_dataset(out, new, renewed, overwrite=overwrite), renewed
 
 
 def _driver(metadata: dict) -> str:

@@ -54,7 +54,8 @@ METRIC_COLUMNS = [
 ]
 
 # Where a run folder keeps its base (RunFolder.keep_base), relative to the folder.
-BASE_FILES = {"checkpoint": "base/act.pt", "demos": "base/demos"}
+BASE_FILES = {"checkpoint": "base/act.pt", "demos": "base/demos",
+              "encoder": "base/encoder.pt"}  # a pixel run's frozen encoder
 
 CHECKPOINT_NAME = re.compile(r"^transitions-\d{8}$")  # what _checkpoint names them
 LOCK_FILE = "train.lock"
@@ -121,7 +122,7 @@ class RunFolder:
 
     def keep_base(self, base_files: dict) -> dict:
         """Copies the files the run's base comes from (``Setup.base_files``: ``checkpoint``,
-        ``demos``) into RUN_DIR/base; returns their names there, relative to the folder."""
+        ``demos``, a pixel run's ``encoder``) into RUN_DIR/base; returns their names there, relative to the folder."""
         kept = {}
         for name, target in BASE_FILES.items():
             source = base_files.get(name)
@@ -141,6 +142,8 @@ class RunFolder:
             values["base.checkpoint"] = str((self.path / BASE_FILES["checkpoint"]).resolve())
         if (self.path / BASE_FILES["demos"]).is_dir():
             values["base.demos"] = str((self.path / BASE_FILES["demos"]).resolve())
+        if (self.path / BASE_FILES["encoder"]).is_file():
+            values["encoder.weights"] = str((self.path / BASE_FILES["encoder"]).resolve())
         if not values:
             return config
         if "base.checkpoint" in values:

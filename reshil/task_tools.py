@@ -19,8 +19,7 @@ from tensordict import TensorDict  # noqa: E402
 
 from reshil import files  # noqa: E402
 from reshil import video as reshil_video  # noqa: E402
-from reshil.tasks import (ACTION_DIM, flatten_observation, load,  # noqa: E402
-                          image_keys, observation_function, observation_keys,
+from reshil.tasks import (ACTION_DIM, load, observation_function,  # noqa: E402
                           policy_observation_keys)
 
 
@@ -29,15 +28,28 @@ POLICY_NAMES: tuple[str, ...] = ("expert", "random", "zero")
 
 
 class BasePolicyRunner:
-    """A frozen base policy (``base:CKPT``) as a numpy policy on the raw composer env."""
+    """A frozen base policy (``base:CKPT``) as a numpy policy on the raw composer env. A
+    pixel base needs its ``encoder`` (the one its observations were encoded with) and a
+    pixel env of its image size."""
 
-    def __init__(self, path: str, env: reshil_envs.Environment, *, task: str) -> None:
+    def __init__(self, path: str, env: reshil_envs.Environment, *, task: str,
+                 encoder=None) -> None:
         from reshil import base_policy
 
-        self._keys = observation_keys(env)
-        checkpoint = base_policy.load_checkpoint(
-            path, task=task, observation_dim=sum(
-                int(np.prod(s.shape)) for s in env.observation_spec().values()))
+        observation = base_policy.load_checkpoint(path, task=task).get("observation", {})
+        pixels = observation.get("obs", "state") != "state"
+        if pixels and (encoder is None or encoder.fingerprint() != observation.get("encoder")):
+            raise ValueError(
+                f"{path} is a pixel base ({observation.get('image_size')} px, encoder "
+                f"{observation.get('encoder')}): pass the encoder it was trained with "
+                f"(`reshil eval --encoder FILE`; "
+                + ("none given)" if encoder is None
+                   else f"the one given is {encoder.fingerprint()})"))
+        if not pixels and encoder is not None:
+            raise ValueError(f"{path} is a state base: it takes no encoder")
+        self._keys = policy_observation_keys(env, encoded=pixels)
+        self._observe = observation_function(env, encoder if pixels else None)
+        checkpoint = base_policy.load_checkpoint(path, task=task)
         if checkpoint["observation_keys"] != self._keys:
             raise ValueError(f"{path} was trained on observations {checkpoint['observation_keys']}, "
                              f"the env gives {self._keys}")
@@ -47,18 +59,21 @@ class BasePolicyRunner:
         self.policy.reset()
 
     def __call__(self, observation: dict) -> np.ndarray:
-        flat = torch.as_tensor(flatten_observation(observation, self._keys), dtype=torch.float32)
+        flat = torch.as_tensor(self._observe(observation), dtype=torch.float32)
         td = self.policy(TensorDict({"observation": flat, "env_index": torch.tensor(0)}))
         return td["action_base"].double().numpy()
 
 
-def make_policy(name: str, env: reshil_envs.Environment, *, seed: int, task: str | None = None
-                ) -> Callable[[dict], np.ndarray]:
+def make_policy(name: str, env: reshil_envs.Environment, *, seed: int, task: str | None = None,
+                encoder=None) -> Callable[[dict], np.ndarray]:
     """A numpy policy by name: ``expert`` (scripted, privileged), ``random`` (uniform in the
-    action box), ``zero`` (stand still), ``base:CKPT`` (a pretrained ACT base policy). A
-    trained run is evaluated as its training evaluated it (``reshil.evaluation``)."""
+    action box), ``zero`` (stand still), ``base:CKPT`` (a pretrained ACT base policy; a
+    pixel one with its ``encoder``). A trained run is evaluated as its training evaluated
+    it (``reshil.evaluation``)."""
     if name.startswith("base:"):
-        return BasePolicyRunner(name.removeprefix("base:"), env, task=task)
+        return BasePolicyRunner(name.removeprefix("base:"), env, task=task, encoder=encoder)
+    if encoder is not None:
+        raise ValueError(f"--encoder is for a pixel base (base:CKPT), not {name!r}")
     if name == "expert":
         return reshil_envs.make_expert(env)
     if name == "random":
@@ -80,6 +95,7 @@ def evaluate(
     progress: Callable | None = None,
     video=None,
     video_episodes: int = 3,
+    encoder=None,
 ) -> dict:
     """Runs ``policy`` on ``episodes`` fixed initial configurations of ``task`` (derived
     from ``seed``, the same for every policy) and summarises the results.
@@ -91,13 +107,22 @@ def evaluate(
     reason the operator gave); without an operator the last two are 0 and empty.
     ``video``: a folder the first ``video_episodes`` episodes are filmed into (MP4s,
     ``reshil.video``; filming does not change the episodes), listed under ``videos``.
+    ``encoder``: a pixel base's (``base:CKPT``); the env then renders the cameras at the
+    base's image size.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if operator not in (None, "sim"):
         raise ValueError(f"operator must be 'sim' or None, got {operator!r}")
-    env = load(task, seed=seed)
-    act = make_policy(policy, env, seed=seed, task=task)
+    if encoder is None:
+        env = load(task, seed=seed)
+    else:
+        from reshil import base_policy
+
+        facts = (base_policy.load_checkpoint(policy.removeprefix("base:"), task=task)
+                 .get("observation", {}) if policy.startswith("base:") else {})
+        env = load(task, seed=seed, obs="pixels", image_size=facts.get("image_size", 84))
+    act = make_policy(policy, env, seed=seed, task=task, encoder=encoder)
     human = reshil_envs.SimulatedOperator(env, seed=seed) if operator == "sim" else None
     configs = reshil_envs.evaluation_configs(env, episodes, seed)
     iterator = progress(configs) if progress is not None else configs

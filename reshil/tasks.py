@@ -44,6 +44,7 @@ if CONTROL_HZ != _config.CONTROL_HZ:
                       f"{_config.CONTROL_HZ} Hz")
 
 OBSERVATION_KEY = "observation"
+PROPRIOCEPTION_KEY = "proprioception"  # a batched pixel env's flat proprioception, briefly
 INFO_KEYS = ("success", "failure_reason")  # written next to the observation, not inside it
 
 
@@ -296,14 +297,36 @@ class GymnasiumVectorEnv(gymnasium.vector.SyncVectorEnv):
         return super().step(actions)
 
 
-def make_batched_env(task: str, num_envs: int, *, seed: int = 0, **kwargs) -> SerialEnv:
+def make_batched_env(task: str, num_envs: int, *, seed: int = 0, encoder=None, **kwargs
+                     ) -> SerialEnv | TransformedEnv:
     """``num_envs`` ``make_env`` envs side by side in a TorchRL ``SerialEnv`` (batch size
     ``[num_envs]``; every action checked before any sub-env steps); sub-env ``i`` is seeded
-    ``seed + i``. ``kwargs`` go to ``make_env``."""
+    ``seed + i``. ``kwargs`` go to ``make_env``.
+
+    With an ``encoder`` (pixel observations), the sub-envs give their images and the
+    batch is encoded as one: every sub-env's cameras in one call of the encoder (a larger
+    batch costs less per image on a CPU), then ``"observation"`` as ``make_env`` builds
+    it. (A convolution may round a larger batch differently in the last bits; at 32 px the
+    features came out bitwise equal to one env's.)"""
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    return CheckedSerialEnv(num_envs, [lambda i=i: make_env(task, seed=seed + i, **kwargs)
-                                       for i in range(num_envs)])
+    batched = CheckedSerialEnv(num_envs, [lambda i=i: make_env(task, seed=seed + i, **kwargs)
+                                          for i in range(num_envs)])
+    if encoder is None:
+        return batched
+    from torchrl.envs import RenameTransform
+
+    from reshil.encoder import EncodeImages, feature_key
+
+    cameras = [key for key, spec in batched.observation_spec.items()
+               if spec.dtype == torch.uint8]
+    if not cameras:
+        raise ValueError("an encoder needs pixel observations (obs='pixels')")
+    return TransformedEnv(batched, Compose(
+        RenameTransform(in_keys=[OBSERVATION_KEY], out_keys=[PROPRIOCEPTION_KEY]),
+        EncodeImages(encoder, cameras),
+        CatTensors(in_keys=[PROPRIOCEPTION_KEY, *map(feature_key, cameras)],
+                   out_key=OBSERVATION_KEY, sort=False)))
 
 
 def set_next_configs(env, configs: list) -> None:

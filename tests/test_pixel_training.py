@@ -208,3 +208,65 @@ def test_everything_that_changes_the_default_encoder_is_in_its_cache_key(tmp_pat
     names = {f.name for f in dataclasses.fields(EncoderConfig)} - {"weights", "cache"}
     assert names == {"episodes_per_task", "snapshots", "iterations", "batch_size", "lr",
                      "temperature", "threads", "seed"}
+
+
+def test_a_pixel_run_folder_keeps_its_encoder_and_evaluates_from_it(tiny_pixels, tmp_path,
+                                                                     capsys, tiny_encoder):
+    import json
+
+    run_dir = tmp_path / "run"
+    _train(capsys, "res_hil", *tiny_pixels, "budget_transitions_override=30",
+           "--out", str(run_dir))
+    kept = run_dir / "base" / "encoder.pt"
+    assert kept.read_bytes() == tiny_encoder.read_bytes()
+    code = cli.main(["eval", "--policy", f"run:{run_dir}", "--episodes", "2", "--json",
+                     "--quiet"])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    assert json.loads(out.out)["episodes"] == 2
+
+
+def test_a_pixel_base_evaluates_with_its_encoder_and_only_with_it(tiny_pixels, tmp_path,
+                                                                  capsys):
+    import json
+
+    from reshil.encoder import ResNetEncoder, save_encoder
+
+    base = next(item for item in tiny_pixels if item.startswith("base.checkpoint="))
+    base = base.removeprefix("base.checkpoint=")
+    encoder = next(item for item in tiny_pixels if item.startswith("encoder.weights="))
+    encoder = encoder.removeprefix("encoder.weights=")
+    argv = ["eval", "--task", "peg_in_hole_easy", "--policy", f"base:{base}",
+            "--episodes", "1", "--json", "--quiet"]
+    def code(*args):
+        try:
+            return cli.main([*argv, *args])
+        except SystemExit as exit:
+            return exit.code
+
+    assert code("--encoder", encoder) == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == 1
+    assert code() == 2
+    assert "is a pixel base (32 px" in capsys.readouterr().err
+    other = save_encoder(tmp_path / "other.pt", ResNetEncoder().freeze())
+    assert code("--encoder", str(other)) == 2
+    assert "the one given is" in capsys.readouterr().err
+
+
+def test_a_recorded_state_dataset_rerenders_as_the_pixel_dataset_of_its_episodes(
+        tmp_path, tiny_encoder):
+    encoder = common.load_encoder(tiny_encoder)
+    state, _ = demos.collect("vent_insertion", episodes=2, seed=3, out=tmp_path / "state")
+    pixels, _ = demos.collect("vent_insertion", episodes=2, seed=3, out=tmp_path / "pixels",
+                              image_size=TINY_IMAGE, encoder=encoder)
+    done = []
+    path, metadata = demos.rerender(state, tmp_path / "rerendered", encoder=encoder,
+                                    image_size=TINY_IMAGE, progress=done.append)
+    assert done == [1, 2]
+    again, facts = demos.load_dataset(path)
+    direct, direct_facts = demos.load_dataset(pixels)
+    assert (again == direct.to_tensordict()).all()
+    for name in ("observation", "observation_keys", "observation_dim", "episode_attempts"):
+        assert facts[name] == direct_facts[name]
+    with pytest.raises(ValueError, match="does not hold state observations"):
+        demos.rerender(pixels, tmp_path / "twice", encoder=encoder, image_size=TINY_IMAGE)
