@@ -306,7 +306,10 @@ def rerender(path: str | pathlib.Path, out: str | pathlib.Path, *, encoder,
     """A pixel-training copy of a recorded state dataset: every episode replayed from its
     initial configuration with its recorded actions (each must end as recorded), its
     observations now proprioception and the cameras' features through ``encoder`` at
-    ``image_size``. The actions, rewards and episodes are the recorded ones.
+    ``image_size``. The actions, rewards and episodes are the recorded ones. (The replay
+    steps the recorded float32 actions, so its states are the recorded episode's to within
+    that rounding: on the vent, features within 2e-5 of a pixel dataset collected
+    directly.)
     ``progress(episodes_done)`` is called after every episode."""
     from reshil import tasks
 

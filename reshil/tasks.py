@@ -163,6 +163,7 @@ def make_env(
     obs: str = "state",
     image_size: int | tuple[int, int] = 84,
     encoder=None,
+    observation_key: str = OBSERVATION_KEY,
     **overrides,
 ) -> TransformedEnv:
     """A TorchRL environment for ``task``: float32 observations concatenated into
@@ -173,6 +174,8 @@ def make_env(
     replaced by its features at every step and ``"observation"`` is the proprioception
     then every camera's features (``policy_observation_keys``), as pixel training uses.
 
+    ``observation_key`` names the flat observation's entry (``make_batched_env`` has its
+    sub-envs write proprioception under another name, then encodes the batch).
     ``overrides`` replace fields of the task's settings (e.g. ``time_limit_s=20``).
     """
     raw = load(task, seed=seed, obs=obs, image_size=image_size, **overrides)
@@ -187,7 +190,7 @@ def make_env(
     # the gymnasium env and the demonstration datasets use.
     transforms.append(CatTensors(in_keys=policy_observation_keys(raw, encoded=encoder
                                                                  is not None),
-                                 out_key=OBSERVATION_KEY, sort=False))
+                                 out_key=observation_key, sort=False))
     return TransformedEnv(base, Compose(*transforms))
 
 
@@ -310,12 +313,14 @@ def make_batched_env(task: str, num_envs: int, *, seed: int = 0, encoder=None, *
     features came out bitwise equal to one env's.)"""
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    batched = CheckedSerialEnv(num_envs, [lambda i=i: make_env(task, seed=seed + i, **kwargs)
-                                          for i in range(num_envs)])
+    # With an encoder, each sub-env writes its proprioception under its own name: a
+    # partial step (some sub-envs done) writes the sub-envs' entries into the batch's, so
+    # a sub-env's "observation" may not be another size than the batch's.
+    inner = {} if encoder is None else {"observation_key": PROPRIOCEPTION_KEY}
+    batched = CheckedSerialEnv(num_envs, [
+        lambda i=i: make_env(task, seed=seed + i, **inner, **kwargs) for i in range(num_envs)])
     if encoder is None:
         return batched
-    from torchrl.envs import RenameTransform
-
     from reshil.encoder import EncodeImages, feature_key
 
     cameras = [key for key, spec in batched.observation_spec.items()
@@ -323,7 +328,6 @@ def make_batched_env(task: str, num_envs: int, *, seed: int = 0, encoder=None, *
     if not cameras:
         raise ValueError("an encoder needs pixel observations (obs='pixels')")
     return TransformedEnv(batched, Compose(
-        RenameTransform(in_keys=[OBSERVATION_KEY], out_keys=[PROPRIOCEPTION_KEY]),
         EncodeImages(encoder, cameras),
         CatTensors(in_keys=[PROPRIOCEPTION_KEY, *map(feature_key, cameras)],
                    out_key=OBSERVATION_KEY, sort=False)))

@@ -9,6 +9,7 @@ import dataclasses
 import functools
 
 import pytest
+import torch
 from torchrl.envs import CatTensors, Compose, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -43,22 +44,25 @@ def flat_transforms(env) -> list:
 
 
 def observation_sources(env) -> list[str]:
-    """The raw env entries that ``"observation"`` is built from: the inputs of the
-    ``CatTensors`` that writes it, each camera feature traced back to its camera."""
+    """The raw env entries that ``"observation"`` is built from: each ``CatTensors``
+    input traced back (a batched env concatenates its sub-envs' proprioception with the
+    features), each camera feature back to its camera."""
     transforms = flat_transforms(env)
-    cats = [t for t in transforms if isinstance(t, CatTensors) and t.out_keys == [keys.OBSERVATION]]
-    assert len(cats) == 1
-    encoders = [t for t in transforms if isinstance(t, EncodeImages)]
-    produced = {out: camera for t in encoders for camera, out in zip(t.in_keys, t.out_keys)}
-    return [produced.get(key, key) for key in cats[0].in_keys]
-
-
-def leaf_env(env):
-    """The make_env env of a collection env, or the first sub-env of a batched
-    evaluation env."""
     if isinstance(env.base_env, SerialEnv):
-        return tasks._sub_envs(env)[0]
-    return env
+        transforms += flat_transforms(tasks._sub_envs(env)[0])
+    made = {}
+    for transform in transforms:
+        if isinstance(transform, CatTensors):
+            assert transform.out_keys[0] not in made
+            made[transform.out_keys[0]] = list(transform.in_keys)
+        if isinstance(transform, EncodeImages):
+            made.update({out: [camera] for camera, out in
+                         zip(transform.in_keys, transform.out_keys)})
+
+    def sources(key):
+        return [leaf for part in made[key] for leaf in sources(part)] if key in made else [key]
+
+    return sources(keys.OBSERVATION)
 
 
 @pytest.mark.parametrize("recipe", ["res_hil", "hil_serl", "resfit", "act"])
@@ -78,7 +82,7 @@ def test_no_privileged_key_reaches_a_pixel_policy_or_critic(tiny_pixels, recipe)
                                        keys.ENV_INDEX}, name
     cameras = list(tasks.first_composer_env(setup.eval_env).task.cameras)
     for env in filter(None, (setup.env, setup.eval_env)):
-        sources = observation_sources(leaf_env(env))
+        sources = observation_sources(env)
         assert sources == [*PROPRIOCEPTION, *cameras]
         assert not set(sources) & privileged_keys("peg_in_hole_easy")
 
@@ -93,10 +97,11 @@ def test_pixel_training_envs_hold_their_specs_and_read_no_task_state(task, tiny_
     check_env_specs(env)
     eval_env = common.evaluation_env(config, functools.partial(ZeroBasePolicy, 6))
     check_env_specs(eval_env)
-    raw = tasks.composer_env_of(leaf_env(env))
-    sources = observation_sources(leaf_env(env))
-    assert sources == [*PROPRIOCEPTION, *raw.task.cameras]
-    assert not set(sources) & privileged_keys(task)
+    raw = tasks.composer_env_of(env)
+    for built in (env, eval_env):
+        sources = observation_sources(built)
+        assert sources == [*PROPRIOCEPTION, *raw.task.cameras]
+        assert not set(sources) & privileged_keys(task)
     width = 24 + 512 * len(raw.task.cameras)
     assert env.observation_spec[keys.OBSERVATION].shape == (width,)
     assert eval_env.observation_spec[keys.OBSERVATION].shape == (2, width)
@@ -265,8 +270,34 @@ def test_a_recorded_state_dataset_rerenders_as_the_pixel_dataset_of_its_episodes
     assert done == [1, 2]
     again, facts = demos.load_dataset(path)
     direct, direct_facts = demos.load_dataset(pixels)
-    assert (again == direct.to_tensordict()).all()
+    for key in direct.keys(True, True):  # all but the observations: the recorded values
+        if keys.OBSERVATION not in key:
+            assert torch.equal(again[key], direct[key]), key
+    # the replay steps the recorded float32 actions, the demonstrator stepped float64 ones
+    for key in (keys.OBSERVATION, ("next", keys.OBSERVATION)):
+        torch.testing.assert_close(again[key], direct[key], rtol=0, atol=1e-3)
     for name in ("observation", "observation_keys", "observation_dim", "episode_attempts"):
         assert facts[name] == direct_facts[name]
     with pytest.raises(ValueError, match="does not hold state observations"):
         demos.rerender(pixels, tmp_path / "twice", encoder=encoder, image_size=TINY_IMAGE)
+
+
+def test_a_batched_pixel_env_steps_some_sub_envs_and_encodes_them_as_one_env_does(
+        tiny_encoder):
+    """A partial step (evaluation steps only the sub-envs whose episode runs) writes the
+    stepped sub-envs' entries into the batch's."""
+    encoder = common.load_encoder(tiny_encoder)
+    batched = tasks.make_batched_env("peg_in_hole_easy", 3, seed=0, obs="pixels",
+                                     image_size=TINY_IMAGE, encoder=encoder)
+    single = tasks.make_env("peg_in_hole_easy", seed=0, obs="pixels", image_size=TINY_IMAGE,
+                            encoder=encoder)
+    td = batched.reset()
+    alone = single.reset()
+    torch.testing.assert_close(td[keys.OBSERVATION][0], alone[keys.OBSERVATION])
+    td[keys.ACTION] = torch.full((3, 6), 0.3)
+    td["_step"] = torch.tensor([True, False, True])
+    out = batched.step(td)["next"]
+    alone[keys.ACTION] = torch.full((6,), 0.3)
+    torch.testing.assert_close(out[keys.OBSERVATION][0],
+                               single.step(alone)["next", keys.OBSERVATION])
+    assert out[keys.OBSERVATION].shape == (3, 24 + 2 * 512)
