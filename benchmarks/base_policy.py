@@ -102,7 +102,7 @@ def main() -> None:
     encoder = None
     if args.obs == "pixels":
         from reshil.encoder import load_encoder
-        from reshil_recipes.common import default_encoder
+        from reshil.task_tools import default_encoder
 
         encoder = load_encoder(default_encoder(settings.EncoderConfig(), args.image_size)
                                if args.encoder == "default" else args.encoder)

@@ -142,7 +142,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.encoder == "default":
-        from reshil_recipes.common import default_encoder
+        from reshil.task_tools import default_encoder
 
         path = default_encoder(TrainConfig().encoder, args.image_size)
     else:

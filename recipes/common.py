@@ -5,12 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
-import json
 import pathlib
-import time
 
-import numpy as np
 import torch
 from tensordict import TensorDictBase
 
@@ -19,71 +15,15 @@ from typing import Callable
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, TransformedEnv
 
-import reshil
 from reshil import base_policy, demos, keys, tasks
 from reshil.buffers import label_demonstrations
 from reshil.config import CONTROL_HZ, ACTConfig, TrainConfig
-from reshil.settings import EncoderConfig
 from reshil.realtime import RealTimePacing
 from reshil.storing import STORED_KEYS
 from reshil.transforms import InterventionTransform, ResidualActionTransform, TransitionCounter
 
 
 # ----------------------------------------------------------------- the visual encoder
-
-ENCODER_FILE = "encoder.pt"
-
-
-def default_encoder(settings: EncoderConfig, image_size: int, *, progress: bool = True
-                    ) -> pathlib.Path:
-    """The default encoder's file for ``image_size`` images: pretrained once (renders of
-    every task's scenes, ``task_tools.scene_views``; ``encoder.pretrain_contrastive``) and
-    cached under ``settings.cache`` in a cell named by everything that changes its
-    weights: the settings, the image size, the tasks, the thread count and the library
-    versions."""
-    from reshil import encoder
-
-    recipe = {"format": encoder.ENCODER_FORMAT, "image_size": image_size,
-              "tasks": tasks.task_names(), "libraries": reshil.library_versions(),
-              **{key: value for key, value in dataclasses.asdict(settings).items()
-                 if key not in ("weights", "cache")}}
-    key = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
-    path = pathlib.Path(settings.cache) / f"resnet10-{image_size}px-{key}" / ENCODER_FILE
-    if path.is_file():
-        return path
-    return _make_default_encoder(path, settings, image_size, recipe, progress=progress)
-
-
-def _make_default_encoder(path: pathlib.Path, settings: EncoderConfig, image_size: int,
-                          recipe: dict, *, progress: bool) -> pathlib.Path:
-    from reshil import encoder, files, task_tools
-
-    started = time.perf_counter()
-    names = tasks.task_names()
-    bar = _bar(len(names) * settings.episodes_per_task, "render scenes for the encoder",
-               "episode", progress)
-    pairs = np.concatenate([task_tools.scene_views(
-        name, episodes=settings.episodes_per_task, snapshots=settings.snapshots,
-        seed=settings.seed, image_size=image_size, progress=lambda: bar.update(1))
-        for name in names])
-    bar.close()
-    rendered_s = time.perf_counter() - started
-    bar = _bar(settings.iterations, "pretrain the encoder", "it", progress)
-    before = torch.get_num_threads()
-    torch.set_num_threads(settings.threads)
-    try:
-        made = encoder.pretrain_contrastive(torch.from_numpy(pairs), settings,
-                                            progress=lambda iteration, loss: bar.update(1))
-    finally:
-        torch.set_num_threads(before)
-        bar.close()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    files.atomic_write_json(path.parent / "recipe.json", recipe)
-    return encoder.save_encoder(path, made, recipe=recipe, pairs=int(pairs.shape[0]),
-                                render_s=round(rendered_s, 1),
-                                pretrain_s=round(time.perf_counter() - started - rendered_s,
-                                                 1))
-
 
 def encoder_file(config: TrainConfig, *, progress: bool = True) -> pathlib.Path | None:
     """The run's encoder weights: ``encoder.weights``, or the default encoder (made once);
@@ -92,6 +32,8 @@ def encoder_file(config: TrainConfig, *, progress: bool = True) -> pathlib.Path 
         return None
     if config.encoder.weights:
         return pathlib.Path(config.encoder.weights)
+    from reshil.task_tools import default_encoder
+
     return default_encoder(config.encoder, config.image_size, progress=progress)
 
 
@@ -381,7 +323,7 @@ def _bar(total: int, desc: str, unit: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit=unit, disable=not enabled)
 
 
-__all__ = ["CollectionEnv", "FrozenBase", "base_checkpoint", "cache_cell", "default_encoder",
+__all__ = ["CollectionEnv", "FrozenBase", "base_checkpoint", "cache_cell",
            "demo_dataset", "demo_transitions", "demonstrations", "encoder_file", "encoder_files",
            "env_options",
            "envs", "frozen_base", "load_encoder", "make_operator", "nobody", "observation_of",

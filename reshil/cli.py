@@ -219,7 +219,7 @@ def _cmd_demos_rerender(args: argparse.Namespace) -> int:
     if not 16 <= args.image_size <= 480:
         raise ValueError(f"--image-size must be in [16, 480], got {args.image_size}")
     if args.encoder == "default":
-        from reshil_recipes.common import default_encoder
+        from reshil.task_tools import default_encoder
 
         weights = default_encoder(EncoderConfig(), args.image_size, progress=not args.quiet)
     else:

@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import hashlib
+import json
 import pathlib
+import time
 from typing import Callable, Literal
 
 import reshil_envs  # first: it sets MUJOCO_GL=egl, which must precede importing dm_control
@@ -17,7 +20,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
+import reshil  # noqa: E402
 from reshil import files  # noqa: E402
+from reshil.settings import EncoderConfig  # noqa: E402
 from reshil import video as reshil_video  # noqa: E402
 from reshil.tasks import (ACTION_DIM, load, observation_function,  # noqa: E402
                           policy_observation_keys)
@@ -307,6 +312,63 @@ def scene_views(task: str, *, episodes: int, snapshots: int, seed: int, image_si
             progress()
     env.close()
     return np.stack(pairs)
+
+
+ENCODER_FILE = "encoder.pt"
+
+
+def default_encoder(settings: EncoderConfig, image_size: int, *, progress: bool = True
+                    ) -> pathlib.Path:
+    """The default encoder's file for ``image_size`` images: pretrained once (renders of
+    every task's scenes, ``scene_views``; ``reshil.encoder.pretrain_contrastive``) and
+    cached under ``settings.cache`` in a cell named by everything that changes its
+    weights: the settings, the image size, the tasks, the thread count and the library
+    versions."""
+    from reshil import encoder
+
+    recipe = {"format": encoder.ENCODER_FORMAT, "image_size": image_size,
+              "tasks": reshil_envs.task_names(), "libraries": reshil.library_versions(),
+              **{key: value for key, value in dataclasses.asdict(settings).items()
+                 if key not in ("weights", "cache")}}
+    key = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
+    path = pathlib.Path(settings.cache) / f"resnet10-{image_size}px-{key}" / ENCODER_FILE
+    if path.is_file():
+        return path
+    return _make_default_encoder(path, settings, image_size, recipe, progress=progress)
+
+
+def _make_default_encoder(path: pathlib.Path, settings: EncoderConfig, image_size: int,
+                          recipe: dict, *, progress: bool) -> pathlib.Path:
+    from tqdm import tqdm
+
+    from reshil import encoder
+
+    started = time.perf_counter()
+    names = reshil_envs.task_names()
+    bar = tqdm(total=len(names) * settings.episodes_per_task,
+               desc="render scenes for the encoder", unit="episode", disable=not progress)
+    pairs = np.concatenate([scene_views(
+        name, episodes=settings.episodes_per_task, snapshots=settings.snapshots,
+        seed=settings.seed, image_size=image_size, progress=lambda: bar.update(1))
+        for name in names])
+    bar.close()
+    rendered_s = time.perf_counter() - started
+    bar = tqdm(total=settings.iterations, desc="pretrain the encoder", unit="it",
+               disable=not progress)
+    before = torch.get_num_threads()
+    torch.set_num_threads(settings.threads)
+    try:
+        made = encoder.pretrain_contrastive(torch.from_numpy(pairs), settings,
+                                            progress=lambda iteration, loss: bar.update(1))
+    finally:
+        torch.set_num_threads(before)
+        bar.close()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    files.atomic_write_json(path.parent / "recipe.json", recipe)
+    return encoder.save_encoder(path, made, recipe=recipe, pairs=int(pairs.shape[0]),
+                                render_s=round(rendered_s, 1),
+                                pretrain_s=round(time.perf_counter() - started - rendered_s,
+                                                 1))
 
 
 def summarise(results: list, **context) -> dict:

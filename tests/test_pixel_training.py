@@ -13,7 +13,7 @@ import torch
 from torchrl.envs import CatTensors, Compose, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from reshil import cli, demos, keys, recipes, tasks
+from reshil import cli, demos, keys, recipes, task_tools, tasks
 from reshil.base_policy import ZeroBasePolicy
 from reshil.config import TrainConfig
 from reshil.encoder import EncodeImages, feature_key
@@ -183,9 +183,9 @@ TINY_ENCODER = EncoderConfig(episodes_per_task=1, snapshots=1, iterations=1, bat
 
 def test_the_default_encoder_is_made_once_and_its_cell_names_its_recipe(tmp_path):
     settings = dataclasses.replace(TINY_ENCODER, cache=str(tmp_path))
-    path = common.default_encoder(settings, 16, progress=False)
+    path = task_tools.default_encoder(settings, 16, progress=False)
     made = path.stat().st_mtime_ns
-    assert common.default_encoder(settings, 16, progress=False) == path
+    assert task_tools.default_encoder(settings, 16, progress=False) == path
     assert path.stat().st_mtime_ns == made  # cached, not made again
     from reshil import files
 
@@ -201,12 +201,12 @@ def test_the_default_encoder_is_made_once_and_its_cell_names_its_recipe(tmp_path
 def test_everything_that_changes_the_default_encoder_is_in_its_cache_key(tmp_path, monkeypatch,
                                                                          change):
     made = []
-    monkeypatch.setattr(common, "_make_default_encoder",
+    monkeypatch.setattr(task_tools, "_make_default_encoder",
                         lambda path, *args, **kwargs: made.append(path) or path)
     size = change.pop("image_size", 16)
     settings = dataclasses.replace(TINY_ENCODER, cache=str(tmp_path))
-    first = common.default_encoder(settings, 16, progress=False)
-    second = common.default_encoder(dataclasses.replace(settings, **change), size,
+    first = task_tools.default_encoder(settings, 16, progress=False)
+    second = task_tools.default_encoder(dataclasses.replace(settings, **change), size,
                                     progress=False)
     assert first != second and made == [first, second]
     # what does not change the weights leaves the cell: where the weights file would be
