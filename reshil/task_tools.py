@@ -41,7 +41,8 @@ class BasePolicyRunner:
                  encoder=None) -> None:
         from reshil import base_policy
 
-        observation = base_policy.load_checkpoint(path, task=task).get("observation", {})
+        checkpoint = base_policy.load_checkpoint(path, task=task)
+        observation = checkpoint.get("observation", {})
         pixels = observation.get("obs", "state") != "state"
         if pixels and (encoder is None or encoder.fingerprint() != observation.get("encoder")):
             raise ValueError(
@@ -54,7 +55,6 @@ class BasePolicyRunner:
             raise ValueError(f"{path} is a state base: it takes no encoder")
         self._keys = policy_observation_keys(env, encoded=pixels)
         self._observe = observation_function(env, encoder if pixels else None)
-        checkpoint = base_policy.load_checkpoint(path, task=task)
         if checkpoint["observation_keys"] != self._keys:
             raise ValueError(f"{path} was trained on observations {checkpoint['observation_keys']}, "
                              f"the env gives {self._keys}")
@@ -227,13 +227,15 @@ def collect_demonstrations(task: str, *, episodes: int, seed: int,
         timestep = env.reset()
         demonstrator.reset()
         episode = collections.defaultdict(list)
+        seen = observe(timestep.observation)  # each observation made (encoded) once
         while not timestep.last():
             action = demonstrator()
-            episode["observation"].append(observe(timestep.observation))
+            episode["observation"].append(seen)
             episode["action"].append(action)
             timestep = env.step(action)
             episode["reward"].append(timestep.reward)
-            episode["next_observation"].append(observe(timestep.observation))
+            seen = observe(timestep.observation)
+            episode["next_observation"].append(seen)
         attempts += 1
         if env.task.success:
             steps = len(episode["action"])
