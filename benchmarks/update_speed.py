@@ -11,6 +11,10 @@ updates an actor step (-Q1 + residual penalty + masked BC, clip 1) and a soft ta
     python benchmarks/update_speed.py                 # 1 thread, batch 64, 256x256 MLPs
     python benchmarks/update_speed.py --iterations 2000 --repeats 5 --json
     python benchmarks/update_speed.py --profile       # the matrix products' share
+    python benchmarks/update_speed.py --critic-layer-norm   # the recipes' critics
+
+``--critic-layer-norm`` puts LayerNorm after each critic's hidden layers in every learner,
+as the recipes' critics have it (``networks.critic_layer_norm=true``).
 """
 
 from __future__ import annotations
@@ -56,11 +60,12 @@ class TorchRLLearner:
     TorchRL's own vmapped call (what ``TD3Loss`` does) instead of one batched forward."""
 
     def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...], *,
-                 deactivate_vmap: bool = False, fused_adam: bool = True,
-                 torch_vmap: bool = False) -> None:
+                 layer_norm: bool = False, deactivate_vmap: bool = False,
+                 fused_adam: bool = True, torch_vmap: bool = False) -> None:
         self.loss = TD3BCResidualLoss.res_hil(
             make_residual_actor(observation_dim, action_dim, hidden=hidden),
-            make_critic(observation_dim, action_dim, hidden=hidden), bounds=(-1.0, 1.0),
+            make_critic(observation_dim, action_dim, hidden=hidden, layer_norm=layer_norm),
+            bounds=(-1.0, 1.0),
             gamma=GAMMA, lambda_res=LAMBDA_RES, lambda_bc=LAMBDA_BC,
             policy_noise=NOISE, noise_clip=NOISE_CLIP, deactivate_vmap=deactivate_vmap)
         if torch_vmap:
@@ -93,16 +98,19 @@ class TorchRLLearner:
 class PlainLearner:
     """The same update written directly in PyTorch (what CleanRL's TD3 file does)."""
 
-    def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
-        def mlp(inputs, outputs):
+    def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...], *,
+                 layer_norm: bool = False) -> None:
+        def mlp(inputs, outputs, norm=False):
             layers, width = [], inputs
             for h in hidden:
-                layers += [nn.Linear(width, h), nn.ReLU()]
+                layers += [nn.Linear(width, h), *([nn.LayerNorm(h)] if norm else []), nn.ReLU()]
                 width = h
             return nn.Sequential(*layers, nn.Linear(width, outputs))
 
+        self.layer_norm = layer_norm
         self.actor = mlp(observation_dim + action_dim, action_dim)
-        self.critics = nn.ModuleList([mlp(observation_dim + action_dim, 1) for _ in range(2)])
+        self.critics = nn.ModuleList([mlp(observation_dim + action_dim, 1, layer_norm)
+                                      for _ in range(2)])
         self.actor_target = copy.deepcopy(self.actor)
         self.critics_target = copy.deepcopy(self.critics)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4, fused=True)
@@ -151,32 +159,45 @@ class EnsemblePlainLearner(PlainLearner):
     as one foreach lerp: how fast this update can go in eager PyTorch on this machine,
     the reference a faster learner is measured against."""
 
-    def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
-        super().__init__(observation_dim, action_dim, hidden)
-        dims = [observation_dim + action_dim, *hidden, 1]
+    def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...], *,
+                 layer_norm: bool = False) -> None:
+        super().__init__(observation_dim, action_dim, hidden, layer_norm=layer_norm)
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
-        for index in range(len(dims) - 1):  # the plain critics' initial weights, stacked
-            layers = [critic[2 * index] for critic in self.critics]
-            self.weights.append(nn.Parameter(
-                torch.stack([layer.weight.detach().t() for layer in layers])))
-            self.biases.append(nn.Parameter(
-                torch.stack([layer.bias.detach() for layer in layers]).unsqueeze(1)))
-        self.critic_params = [*self.weights, *self.biases]
+        self.norm_weights = nn.ParameterList()
+        self.norm_biases = nn.ParameterList()
+        for critic_layers in zip(*self.critics):  # the plain critics' initial weights, stacked
+            if isinstance(critic_layers[0], nn.Linear):
+                self.weights.append(nn.Parameter(
+                    torch.stack([layer.weight.detach().t() for layer in critic_layers])))
+                self.biases.append(nn.Parameter(
+                    torch.stack([layer.bias.detach() for layer in critic_layers]).unsqueeze(1)))
+            elif isinstance(critic_layers[0], nn.LayerNorm):
+                for name, stacked in (("weight", self.norm_weights),
+                                      ("bias", self.norm_biases)):
+                    stacked.append(nn.Parameter(torch.stack(
+                        [getattr(layer, name).detach() for layer in critic_layers]).unsqueeze(1)))
+        self.critic_params = [*self.weights, *self.biases, *self.norm_weights,
+                              *self.norm_biases]
         self.target_weights = [w.detach().clone() for w in self.weights]
         self.target_biases = [b.detach().clone() for b in self.biases]
+        self.target_norms = [[p.detach().clone() for p in self.norm_weights],
+                             [p.detach().clone() for p in self.norm_biases]]
         self.critic_opt = torch.optim.Adam(self.critic_params, lr=3e-4, fused=True)
         self.actor_params = list(self.actor.parameters())
-        self.online = [*self.actor_params, *self.weights, *self.biases]
+        self.online = [*self.actor_params, *self.critic_params]
         self.targets = [*self.actor_target.parameters(), *self.target_weights,
-                        *self.target_biases]
+                        *self.target_biases, *self.target_norms[0], *self.target_norms[1]]
 
-    @staticmethod
-    def ensemble(weights, biases, x: torch.Tensor) -> torch.Tensor:
+    def ensemble(self, weights, biases, x: torch.Tensor, norms=None) -> torch.Tensor:
+        norm_weights, norm_biases = norms or (self.norm_weights, self.norm_biases)
         x = x.expand(weights[0].shape[0], *x.shape)
         for index, (weight, bias) in enumerate(zip(weights, biases)):
             x = torch.baddbmm(bias, x, weight)
             if index < len(weights) - 1:
+                if self.layer_norm:
+                    x = nn.functional.layer_norm(x, x.shape[-1:]) * norm_weights[index] \
+                        + norm_biases[index]
                 x = torch.relu(x)
         return x
 
@@ -188,7 +209,8 @@ class EnsemblePlainLearner(PlainLearner):
             next_action = (nxt["action_base"] + self.residual(
                 self.actor_target, nxt["observation"], nxt["action_base"]) + noise).clamp(-1, 1)
             next_q = self.ensemble(self.target_weights, self.target_biases,
-                                   torch.cat([nxt["observation"], next_action], -1)).amin(0)
+                                   torch.cat([nxt["observation"], next_action], -1),
+                                   self.target_norms).amin(0)
             target = nxt["reward_shaped"] + GAMMA * (1 - nxt["terminated"].float()) * next_q
         q = self.ensemble(self.weights, self.biases, torch.cat([o, a], -1))
         critic_loss = (q - target).pow(2).mean((1, 2)).sum()
@@ -202,6 +224,10 @@ class EnsemblePlainLearner(PlainLearner):
             for index, (weight, bias) in enumerate(zip(self.weights, self.biases)):
                 q1 = torch.addmm(bias[0].detach(), q1, weight[0].detach())
                 if index < len(self.weights) - 1:
+                    if self.layer_norm:
+                        q1 = nn.functional.layer_norm(q1, q1.shape[-1:]) \
+                            * self.norm_weights[index][0].detach() \
+                            + self.norm_biases[index][0].detach()
                     q1 = torch.relu(q1)
             human = batch["intervention"].squeeze(-1)
             bc = ((residual - (batch["action_human"] - base)) ** 2).sum(-1)[human].mean()
@@ -254,6 +280,8 @@ def main() -> None:
     parser.add_argument("--action-dim", type=int, default=6)
     parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--critic-layer-norm", action="store_true",
+                        help="LayerNorm in every learner's critics, as the recipes have them")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--profile", action="store_true",
                         help="instead: 200 updates of the ensemble plain learner under "
@@ -264,16 +292,17 @@ def main() -> None:
     hidden = tuple(args.hidden)
     batches = make_batches(32, args.batch, args.observation_dim, args.action_dim)
     if args.profile:
-        profile_products(EnsemblePlainLearner(args.observation_dim, args.action_dim, hidden),
-                         batches)
+        profile_products(EnsemblePlainLearner(args.observation_dim, args.action_dim, hidden,
+                                              layer_norm=args.critic_layer_norm), batches)
         return
-    torchrl = TorchRLLearner(args.observation_dim, args.action_dim, hidden)
-    vmapped = TorchRLLearner(args.observation_dim, args.action_dim, hidden, torch_vmap=True)
-    looped = TorchRLLearner(args.observation_dim, args.action_dim, hidden,
-                            deactivate_vmap=True)
-    unfused = TorchRLLearner(args.observation_dim, args.action_dim, hidden, fused_adam=False)
-    plain = PlainLearner(args.observation_dim, args.action_dim, hidden)
-    ensemble = EnsemblePlainLearner(args.observation_dim, args.action_dim, hidden)
+    shape = dict(observation_dim=args.observation_dim, action_dim=args.action_dim,
+                 hidden=hidden, layer_norm=args.critic_layer_norm)
+    torchrl = TorchRLLearner(**shape)
+    vmapped = TorchRLLearner(**shape, torch_vmap=True)
+    looped = TorchRLLearner(**shape, deactivate_vmap=True)
+    unfused = TorchRLLearner(**shape, fused_adam=False)
+    plain = PlainLearner(**shape)
+    ensemble = EnsemblePlainLearner(**shape)
     ours, vmaps, loops, singles, theirs, ensembles = [], [], [], [], [], []
     ratios, vmap_ratios, loop_ratios, fused_ratios = [], [], [], []
     for _ in range(args.repeats):  # interleaved: all see the same machine load
@@ -298,12 +327,15 @@ def main() -> None:
               "loop_over_batched": statistics.median(loop_ratios),
               "fused_over_unfused_adam": statistics.median(fused_ratios),
               "batch": args.batch, "hidden": list(hidden), "threads": args.threads,
+              "critic_layer_norm": args.critic_layer_norm,
               "iterations": args.iterations, "repeats": args.repeats}
     if args.json:
         print(json.dumps(result))
         return
-    print(f"batch {args.batch}, MLPs {hidden}, obs {args.observation_dim}, action "
-          f"{args.action_dim}, {args.threads} thread(s), {args.repeats} x {args.iterations}")
+    print(f"batch {args.batch}, MLPs {hidden}"
+          f"{' (critics with LayerNorm)' if args.critic_layer_norm else ''}, obs "
+          f"{args.observation_dim}, action {args.action_dim}, {args.threads} thread(s), "
+          f"{args.repeats} x {args.iterations}")
     print(f"  TD3BCResidualLoss, critics batched    "
           f"{result['torchrl_updates_per_s']:7.0f} updates/s (median)")
     print(f"  TD3BCResidualLoss, TorchRL's vmap     "

@@ -51,18 +51,31 @@ class _AddBase(TensorDictModuleBase):
 class _EnsembleCritics:
     """TorchRL's vmapped critic call (``TD3Loss._vmap_qvalue_network00``: a TensorDict of
     inputs ``[E, *batch]`` and the E critics' stacked parameters in, the TensorDict with the
-    value out) as one batched forward of a critic that has ``forward_ensemble``
-    (``reshil.networks.CriticMLP``): the same products, about a tenth faster an update
-    (``benchmarks/update_speed.py``)."""
+    value out; with ``shared_inputs``, ``SACLoss._vmap_qnetworkN0``: inputs ``[*batch]``
+    that every critic reads) as one batched forward of a critic that has
+    ``forward_ensemble`` (``reshil.networks.CriticMLP``): the same products without vmap's
+    Python around them (``benchmarks/update_speed.py``)."""
 
-    def __init__(self, network: TensorDictModule) -> None:
+    def __init__(self, network: TensorDictModule, shared_inputs: bool = False) -> None:
         self.network = network
+        self.shared_inputs = shared_inputs
+
+    @staticmethod
+    def applies_to(network, deactivate_vmap: bool) -> bool:
+        """Whether a loss's critic runs this way: reshil's critic, one value out, and the
+        loss not told to loop (``deactivate_vmap``)."""
+        return not deactivate_vmap and len(network.out_keys) == 1 and \
+            getattr(getattr(network, "module", None), "supports_ensemble", False)
 
     def __call__(self, tensordict: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
         inputs = [tensordict.get(key) for key in self.network.in_keys]
+        batch_size = tensordict.batch_size
+        if self.shared_inputs:
+            ensemble = params.batch_size[0]
+            inputs = [x.expand(ensemble, *x.shape) for x in inputs]
+            batch_size = torch.Size([ensemble, *batch_size])
         value = self.network.module.forward_ensemble(params.get("module"), *inputs)
-        return TensorDict({self.network.out_keys[0]: value},
-                          batch_size=tensordict.batch_size)
+        return TensorDict({self.network.out_keys[0]: value}, batch_size=batch_size)
 
 
 class TD3BCResidualLoss(TD3Loss):
@@ -94,7 +107,7 @@ class TD3BCResidualLoss(TD3Loss):
     the actor's loss reads), and writes ``td_error`` for a prioritized buffer; prioritized-replay
     weights (``priority_weight``) weigh every term. ``value_loss`` and ``actor_loss`` are
     separate methods so the loop can delay the actor. reshil's critics
-    (``reshil.networks.make_critic`` without LayerNorm) run as one batched forward
+    (``reshil.networks.make_critic``, with LayerNorm or without) run as one batched forward
     (``CriticMLP.forward_ensemble``) where ``TD3Loss`` vmaps a functional call: the same
     losses, faster; any other critic goes through TorchRL's vmap, as in ``TD3Loss``.
 
@@ -210,9 +223,7 @@ class TD3BCResidualLoss(TD3Loss):
         super()._make_vmap()
         # Critics that can run as one batched module do (``deactivate_vmap``: the loop the
         # caller asked for, as TD3Loss).
-        critic = getattr(self.qvalue_network, "module", None)
-        if not self.deactivate_vmap and getattr(critic, "supports_ensemble", False) and \
-                len(self.qvalue_network.out_keys) == 1:
+        if _EnsembleCritics.applies_to(self.qvalue_network, self.deactivate_vmap):
             self._vmap_qvalue_network00 = _EnsembleCritics(self.qvalue_network)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -332,6 +343,14 @@ class SACLossNoEntropyBackup(SACLoss):
         super().__init__(*args, **kwargs)
         self.backup_entropy = backup_entropy
         self._in_target = False
+
+    def _make_vmap(self) -> None:
+        super()._make_vmap()
+        # reshil's critics as one batched forward, as in TD3BCResidualLoss (SAC v2 reads
+        # every critic on the same inputs: the N0 call)
+        if self._version == 2 and _EnsembleCritics.applies_to(self.qvalue_network,
+                                                              self.deactivate_vmap):
+            self._vmap_qnetworkN0 = _EnsembleCritics(self.qvalue_network, shared_inputs=True)
 
     @property
     def _alpha(self):

@@ -92,10 +92,10 @@ class CriticMLP(nn.Module):
 
     @property
     def supports_ensemble(self) -> bool:
-        """Whether ``forward_ensemble`` can run it: Linear layers and parameter-free
-        activations (not the LayerNorm variant)."""
-        return all(isinstance(layer, nn.Linear) or not any(True for _ in layer.parameters())
-                   for layer in self.mlp)
+        """Whether ``forward_ensemble`` can run it: Linear and LayerNorm layers and
+        parameter-free activations."""
+        return all(isinstance(layer, (nn.Linear, nn.LayerNorm))
+                   or not any(True for _ in layer.parameters()) for layer in self.mlp)
 
     def forward_ensemble(self, params, observation: torch.Tensor,
                          action: torch.Tensor) -> torch.Tensor:
@@ -114,6 +114,13 @@ class CriticMLP(nn.Module):
                 weight = params.get(("mlp", str(index), "weight"))
                 bias = params.get(("mlp", str(index), "bias"))
                 x = torch.baddbmm(bias.unsqueeze(-2), x, weight.transpose(-1, -2))
+            elif isinstance(layer, nn.LayerNorm):
+                # normalised once for all E, then each critic's own affine map
+                x = nn.functional.layer_norm(x, layer.normalized_shape, eps=layer.eps)
+                if layer.elementwise_affine:
+                    x = x * params.get(("mlp", str(index), "weight")).unsqueeze(-2)
+                    if layer.bias is not None:
+                        x = x + params.get(("mlp", str(index), "bias")).unsqueeze(-2)
             else:
                 x = layer(x)
         return x.reshape(ensemble, *batch, x.shape[-1])

@@ -39,10 +39,10 @@ def _batch(seed=0, human_rows=(1, 4)):
     }, batch_size=[N])
 
 
-def _loss(**kwargs):
+def _loss(layer_norm: bool = False, **kwargs):
     torch.manual_seed(0)
     actor = make_residual_actor(OBS, ACT, hidden=(16,), zero_init=False)
-    critic = make_critic(OBS, ACT, hidden=(16,))
+    critic = make_critic(OBS, ACT, hidden=(16,), layer_norm=layer_norm)
     return TD3BCResidualLoss.res_hil(actor, critic, bounds=(-1.0, 1.0), **kwargs)
 
 
@@ -214,18 +214,23 @@ def test_loss_rejects_bad_weights(field, value):
         _loss(**{field: value})
 
 
+@pytest.mark.parametrize("layer_norm", [False, True])
 @pytest.mark.parametrize("batch_dims", [(N,), (2, 3)])
-def test_the_critics_run_as_one_batched_module_with_vmaps_results(batch_dims):
-    """reshil's critics run as one batched forward (``forward_ensemble``) instead of
-    TorchRL's vmapped calls: the same losses, and gradients within float32 rounding of the
-    vmapped ones; a LayerNorm critic keeps TorchRL's vmap."""
+def test_the_critics_run_as_one_batched_module_with_vmaps_results(batch_dims, layer_norm):
+    """reshil's critics, with LayerNorm or without, run as one batched forward
+    (``forward_ensemble``) instead of TorchRL's vmapped calls: the same losses, and
+    gradients within float32 rounding of the vmapped ones."""
     from torchrl.objectives.utils import _vmap_func
 
     from reshil.loss import _EnsembleCritics
 
     batch = _batch().reshape(*batch_dims)
-    torch.manual_seed(0)
-    ours = _loss()
+    ours = _loss(layer_norm=layer_norm)
+    if layer_norm:  # LayerNorm's affine map away from its (1, 0) start, so it counts
+        with torch.no_grad():
+            for name, p in ours.qvalue_network_params.items(True, True):
+                if any(f"mlp.{i}." in ".".join(name) for i in (1, 4)):
+                    p.add_(torch.randn_like(p) * 0.3)
     assert isinstance(ours._vmap_qvalue_network00, _EnsembleCritics)
     vmapped = copy.deepcopy(ours)
     vmapped._vmap_qvalue_network00 = _vmap_func(vmapped.qvalue_network,
@@ -247,7 +252,42 @@ def test_the_critics_run_as_one_batched_module_with_vmaps_results(batch_dims):
     for grad, grad_v in zip(grads, grads_v):
         torch.testing.assert_close(grad, grad_v, rtol=1e-5, atol=1e-7)
 
-    layer_norm = TD3BCResidualLoss(make_residual_actor(OBS, ACT, hidden=(8,)),
-                                   make_critic(OBS, ACT, hidden=(8,), layer_norm=True),
-                                   bounds=(-1.0, 1.0))
-    assert not isinstance(layer_norm._vmap_qvalue_network00, _EnsembleCritics)
+
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_sac_critics_run_as_one_batched_module_with_vmaps_results(layer_norm):
+    """The SAC loss (HIL-SERL's) runs reshil's critics the same way: its critic, actor and
+    temperature losses and their gradients match TorchRL's vmapped call."""
+    from torchrl.objectives.utils import _vmap_func
+
+    from reshil.loss import SACLossNoEntropyBackup, _EnsembleCritics
+    from reshil.networks import make_gaussian_actor
+
+    torch.manual_seed(0)
+    ours = SACLossNoEntropyBackup(make_gaussian_actor(OBS, ACT, action_key="action"),
+                                  make_critic(OBS, ACT, hidden=(16,), layer_norm=layer_norm),
+                                  alpha_init=0.5, target_entropy=-1.0)
+    assert isinstance(ours._vmap_qnetworkN0, _EnsembleCritics)
+    with torch.no_grad():  # the critics apart, and each away from its initial values
+        for p in ours.qvalue_network_params.values(True, True):
+            p.add_(torch.randn_like(p) * 0.3)
+    vmapped = copy.deepcopy(ours)
+    vmapped._vmap_qnetworkN0 = _vmap_func(vmapped.qvalue_network, (None, 0),
+                                          randomness=vmapped.vmap_randomness)
+    batch = _batch()
+    batch["next", "reward"] = batch["next", "reward_shaped"]  # SAC's reward key
+    results = []
+    for loss in (ours, vmapped):
+        torch.manual_seed(1)  # the actions the actor samples
+        value, _ = loss.qvalue_v2_loss(batch.clone())
+        actor, metadata = loss.actor_loss(batch.clone())
+        alpha = loss.alpha_loss(metadata["log_prob"]).mean()
+        (value + actor + alpha).backward()
+        grads = [p.grad.clone() for p in (*loss.qvalue_network_params.values(True, True),
+                                          *loss.actor_network_params.values(True, True))
+                 if p.grad is not None]
+        results.append((value.detach(), actor.detach(), alpha.detach(), grads))
+    for ours_value, theirs in zip(results[0][:3], results[1][:3]):
+        torch.testing.assert_close(ours_value, theirs, rtol=1e-6, atol=0)
+    assert len(results[0][3]) == len(results[1][3]) > 0
+    for grad, grad_v in zip(results[0][3], results[1][3]):
+        torch.testing.assert_close(grad, grad_v, rtol=1e-5, atol=1e-7)
