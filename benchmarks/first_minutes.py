@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import fcntl
 import io
 import math
 import pathlib
@@ -199,6 +200,13 @@ def main() -> None:
             parser.error(f"--variant takes NAME=KEY=VALUE[,KEY=VALUE], got {item!r}")
         variants[name] = values.split(",")
     out = pathlib.Path(args.out) / args.recipe
+    out.mkdir(parents=True, exist_ok=True)
+    # one benchmark process per folder: another would restart the run this one trains
+    lock = (out / ".first_minutes.lock").open("a")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise SystemExit(f"{out} is in use by another first_minutes.py") from None
     for name, values in variants.items():
         runs = {seed: run_one(args.recipe, [*args.overrides, *values], seed, args.minutes,
                               args.probe_every, out / name / f"seed{seed}")

@@ -11,6 +11,7 @@ shortcuts). Their state dicts are the files a user would bring.
 
 from __future__ import annotations
 
+import copy
 
 import numpy as np
 import pytest
@@ -236,6 +237,20 @@ def test_the_encoder_stays_frozen_and_its_fingerprint_names_its_weights(tmp_path
     with torch.no_grad():
         again.layer4[0].bn2.running_mean[0] += 1e-3
     assert again.fingerprint() != encoder.fingerprint()
+
+
+def test_a_frozen_encoder_computes_in_channels_last_with_the_same_features():
+    """``freeze`` lays the weights out channels-last for speed; the features stay those of
+    the plain layout (equal here to the bit; rounding may differ on other CPUs)."""
+    torch.manual_seed(0)
+    plain = trained_looking(ResNetEncoder()).eval()
+    frozen = copy.deepcopy(plain).freeze()
+    assert frozen.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    assert not plain.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    assert frozen.fingerprint() == plain.fingerprint()  # the same weights, laid out otherwise
+    batch = images()
+    with torch.no_grad():
+        torch.testing.assert_close(frozen(batch), plain(batch), rtol=1e-6, atol=1e-6)
 
 
 def test_the_encoder_refuses_what_is_not_an_image_batch():
