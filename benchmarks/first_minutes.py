@@ -151,17 +151,21 @@ def _read(path: pathlib.Path) -> list[dict]:
 
 
 def summary(runs: dict[int, tuple[list[dict], list[dict]]]) -> str:
-    """Per minute: success per seed, then the probes' means (over seeds) in the minute
-    before that point."""
-    lines = ["| minute | success per seed (%) | mean |a_res| online / demo | Q1 gain | "
-             "critic loss | |grad RL| / |grad BC| | cos |",
-             "|---|---|---|---|---|---|---|"]
+    """Per minute: success per seed, the mean |a_res| the policy executed in that point's
+    evaluation episodes (``metrics.csv``'s ``mean_abs_residual``, mean over seeds), then
+    the probes' means (over seeds) in the minute before that point."""
+    lines = ["| minute | success per seed (%) | evaluation's mean |a_res| | actor's mean |a_res| "
+             "online / demo | Q1 gain | critic loss | |grad RL| / |grad BC| | cos |",
+             "|---|---|---|---|---|---|---|---|"]
     minutes = sorted({round(float(r["simulated_minutes"]), 6) for rows, _ in runs.values()
                       for r in rows})
     for minute in minutes:
-        success = [next((100 * float(r["success_rate"]) for r in rows
-                         if round(float(r["simulated_minutes"]), 6) == minute), math.nan)
-                   for rows, _ in runs.values()]
+        at = [next((r for r in rows if round(float(r["simulated_minutes"]), 6) == minute),
+                   None) for rows, _ in runs.values()]
+        success = [100 * float(r["success_rate"]) if r else math.nan for r in at]
+        evaluated = [float(r["mean_abs_residual"]) for r in at
+                    if r and r["mean_abs_residual"] not in ("", None)
+                    and not math.isnan(float(r["mean_abs_residual"]))]
         window = [d for _, probes in runs.values() for d in probes
                   if minute - 1 < d["transitions"] / TRANSITIONS_PER_MINUTE <= minute]
 
@@ -171,6 +175,7 @@ def summary(runs: dict[int, tuple[list[dict], list[dict]]]) -> str:
 
         lines.append(
             f"| {minute:g} | {' / '.join(f'{s:.0f}' for s in success)} | "
+            f"{statistics.mean(evaluated) if evaluated else math.nan:.3f} | "
             f"{mean('residual_online'):.3f} / {mean('residual_demo'):.3f} | "
             f"{mean('q_gain'):+.3f} | {mean('loss_qvalue'):.3f} | "
             f"{mean('grad_rl'):.3f} / {mean('grad_bc'):.3f} | {mean('grad_cos'):+.2f} |")
@@ -193,6 +198,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.probe_every < 1 or args.minutes <= 0:
         parser.error("--probe-every must be >= 1 and --minutes > 0")
+    for item in args.overrides:
+        if "=" not in item:
+            parser.error(f"after --, give key=value config values, got {item!r}")
     variants = {"default": []}
     for item in args.variant:
         name, sep, values = item.partition("=")
