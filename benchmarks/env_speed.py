@@ -6,8 +6,10 @@ composer env and the TorchRL env with its transforms, measured in one run, in fr
     python benchmarks/env_speed.py --tasks peg_in_hole_easy --obs pixels --one-core
     python benchmarks/env_speed.py --tasks peg_in_hole_hard --steps 3000 --json
 
-For pixels it also times the encoder on one step's images (every camera, one batch) and
-the pixel training env (render, encode, concatenate: what ``obs=pixels`` steps).
+For pixels it also times the encoder on one step's images (every camera, one batch; the
+frozen encoder's channels-last weights, and the same weights laid out contiguously,
+interleaved) and the pixel training env (render, encode, concatenate: what ``obs=pixels``
+steps).
 
 ``--one-core`` pins the process to one CPU and the software renderer (llvmpipe) to one
 thread. For state observations it also times dm_control's ``physics.step()`` called once
@@ -18,6 +20,7 @@ per physics step against one call for a whole control step: the cost that
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import statistics
@@ -160,7 +163,16 @@ def measure(task: str, obs: str, args: argparse.Namespace) -> dict:
         encoder = _encoder(args.encoder)
         result["encoder"] = args.encoder
         result["cameras"] = len(load(task).task.cameras)
-        result["encode_ms_per_step"] = time_encode(task, args.image_size, encoder)
+        # the frozen encoder computes channels-last; the same weights laid out contiguously
+        # (as before that), interleaved in one run
+        contiguous = copy.deepcopy(encoder).to(memory_format=torch.contiguous_format)
+        timed = [(time_encode(task, args.image_size, encoder),
+                  time_encode(task, args.image_size, contiguous))
+                 for _ in range(max(1, args.repeats))]
+        result["encode_ms_per_step"] = statistics.median(t for t, _ in timed)
+        result["encode_contiguous_ms_per_step"] = statistics.median(t for _, t in timed)
+        result["encode_contiguous_over_channels_last"] = statistics.median(
+            c / t for t, c in timed)
         # the pixel training env: render, encode, concatenate (what obs=pixels steps)
         trained = [time_torchrl(task, obs, args.image_size, actions, args.episode_steps,
                                 encoder) for _ in range(max(1, args.repeats // 2))]
@@ -241,7 +253,10 @@ def _print(result: dict) -> None:
           f"(+{result['torchrl_overhead_ms_per_step']:.2f} ms per step)")
     if "encode_ms_per_step" in result:
         print(f"  encode one step's {result['cameras']} images ({result['encoder']}): "
-              f"{result['encode_ms_per_step']:.1f} ms; pixel training env (render + "
+              f"{result['encode_ms_per_step']:.1f} ms channels-last, "
+              f"{result['encode_contiguous_ms_per_step']:.1f} ms contiguous "
+              f"({result['encode_contiguous_over_channels_last']:.2f}x in one run); "
+              f"pixel training env (render + "
               f"encode): {result['pixel_training_env_steps_per_s']:.0f} steps/s, "
               f"{result['pixel_training_env_ms_per_step']:.1f} ms per step")
     if "ms_per_image_kept_renderer" in result:

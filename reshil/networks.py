@@ -72,6 +72,13 @@ class ResidualMLP(nn.Module):
         return self.scale * torch.tanh(self.mlp(self.normalise(observation), action_base))
 
 
+# From this many inputs a batched critic layer computes (W x^T)^T instead of x W^T.
+# Measured on one thread, batch 64, LayerNorm critics, the whole update in one run: with
+# the 1,054-wide first layer of a pixel critic, 74 against 59 updates/s; applied to the
+# 256-wide layers too it cost the state learner 138 -> 126 updates/s.
+WIDE_LAYER_INPUTS = 512
+
+
 class CriticMLP(nn.Module):
     """``Q(o, a) = MLP([normalise(o), a])``."""
 
@@ -113,7 +120,14 @@ class CriticMLP(nn.Module):
             if isinstance(layer, nn.Linear):
                 weight = params.get(("mlp", str(index), "weight"))
                 bias = params.get(("mlp", str(index), "bias"))
-                x = torch.baddbmm(bias.unsqueeze(-2), x, weight.transpose(-1, -2))
+                if layer.in_features >= WIDE_LAYER_INPUTS:
+                    # (W x^T)^T: the weight's gradient comes out as [E, out, in], its own
+                    # layout; x W^T's comes out transposed and is copied into it (2.4 ms an
+                    # update for the 1,054-wide first layer of a pixel critic)
+                    x = torch.baddbmm(bias.unsqueeze(-1), weight, x.transpose(-1, -2)) \
+                        .transpose(-1, -2)
+                else:
+                    x = torch.baddbmm(bias.unsqueeze(-2), x, weight.transpose(-1, -2))
             elif isinstance(layer, nn.LayerNorm):
                 # normalised once for all E, then each critic's own affine map
                 x = nn.functional.layer_norm(x, layer.normalized_shape, eps=layer.eps)

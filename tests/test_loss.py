@@ -291,3 +291,32 @@ def test_sac_critics_run_as_one_batched_module_with_vmaps_results(layer_norm):
     assert len(results[0][3]) == len(results[1][3]) > 0
     for grad, grad_v in zip(results[0][3], results[1][3]):
         torch.testing.assert_close(grad, grad_v, rtol=1e-5, atol=1e-7)
+
+
+def test_a_wide_critic_layer_gives_each_critics_values_and_gradients():
+    """A first layer of ``WIDE_LAYER_INPUTS`` or more inputs (a pixel observation) runs as
+    (W x^T)^T: the values and gradients are those of each critic run alone."""
+    from reshil.networks import WIDE_LAYER_INPUTS
+
+    torch.manual_seed(0)
+    wide = WIDE_LAYER_INPUTS + 88
+    critic = make_critic(wide, ACT, hidden=(16,), layer_norm=True)
+    assert critic.module.mlp[0].in_features >= WIDE_LAYER_INPUTS
+    members = [copy.deepcopy(critic) for _ in range(2)]
+    with torch.no_grad():
+        for member in members:
+            for p in member.parameters():
+                p.add_(torch.randn_like(p) * 0.3)
+    stacked = torch.stack([TensorDict.from_module(m).detach() for m in members]) \
+        .apply(lambda t: t.clone().requires_grad_())
+    observation, action = torch.randn(2, 5, wide), torch.rand(2, 5, ACT) * 2 - 1
+    together = critic.module.forward_ensemble(stacked.get("module"), observation, action)
+    together.square().sum().backward()
+    for index, member in enumerate(members):
+        alone = member.module(observation[index], action[index])
+        torch.testing.assert_close(together[index], alone, rtol=1e-5, atol=1e-6)
+        alone.square().sum().backward()
+        for name, p in member.named_parameters():
+            if p.requires_grad:
+                grad = stacked.get(tuple(name.split("."))).grad[index]
+                torch.testing.assert_close(grad, p.grad, rtol=1e-4, atol=1e-6)
