@@ -30,6 +30,7 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.objectives import SoftUpdate
 
+from reshil import networks
 from reshil.loss import TD3BCResidualLoss
 from reshil.networks import make_critic, make_residual_actor
 
@@ -282,12 +283,19 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--critic-layer-norm", action="store_true",
                         help="LayerNorm in every learner's critics, as the recipes have them")
+    parser.add_argument("--wide-layer-inputs", type=int, default=None, metavar="N",
+                        help="batched critic layers with N or more inputs compute (W x^T)^T "
+                             "(reshil.networks.WIDE_LAYER_INPUTS, default "
+                             f"{networks.WIDE_LAYER_INPUTS}): 1 for every layer, a large N "
+                             "for none")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--profile", action="store_true",
                         help="instead: 200 updates of the ensemble plain learner under "
                              "torch.profiler, and the time per update in matrix products")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.wide_layer_inputs is not None:
+        networks.WIDE_LAYER_INPUTS = args.wide_layer_inputs
     torch.manual_seed(0)
     hidden = tuple(args.hidden)
     batches = make_batches(32, args.batch, args.observation_dim, args.action_dim)
@@ -328,6 +336,7 @@ def main() -> None:
               "fused_over_unfused_adam": statistics.median(fused_ratios),
               "batch": args.batch, "hidden": list(hidden), "threads": args.threads,
               "critic_layer_norm": args.critic_layer_norm,
+              "wide_layer_inputs": networks.WIDE_LAYER_INPUTS,
               "iterations": args.iterations, "repeats": args.repeats}
     if args.json:
         print(json.dumps(result))

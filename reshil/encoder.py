@@ -154,8 +154,8 @@ class ResNetEncoder(nn.Module):
         self.requires_grad_(False)
         # Channels-last weights: oneDNN's convolutions then take the images in the layout
         # they come in (rendered H x W x 3, which ``prepare`` only permutes) with no reorder
-        # between layers. Measured here on one thread: 1.2-1.6x faster at the 1-20 images a
-        # step encodes, and the same features to the bit (benchmarks/env_speed.py).
+        # between layers. Measured here on one thread: a step's 2-3 images encode 1.18-1.27x
+        # faster, to the same features to the bit (benchmarks/env_speed.py).
         self.to(memory_format=torch.channels_last)
         return self
 

@@ -72,10 +72,10 @@ class ResidualMLP(nn.Module):
         return self.scale * torch.tanh(self.mlp(self.normalise(observation), action_base))
 
 
-# From this many inputs a batched critic layer computes (W x^T)^T instead of x W^T.
-# Measured on one thread, batch 64, LayerNorm critics, the whole update in one run: with
-# the 1,054-wide first layer of a pixel critic, 74 against 59 updates/s; applied to the
-# 256-wide layers too it cost the state learner 138 -> 126 updates/s.
+# From this many inputs a batched critic layer computes (W x^T)^T instead of x W^T: a
+# pixel critic's first layer (1,054 inputs). On the 256-wide layers it does not pay.
+# Measured with benchmarks/update_speed.py --critic-layer-norm --wide-layer-inputs N
+# (docs/notes.md, "A pixel critic's wide first layer").
 WIDE_LAYER_INPUTS = 512
 
 
