@@ -11,6 +11,11 @@ frozen encoder's channels-last weights, and the same weights laid out contiguous
 interleaved) and the pixel training env (render, encode, concatenate: what ``obs=pixels``
 steps).
 
+The TorchRL rows also give the pipeline's own cost: the microseconds per step spent outside
+the composer env's ``step`` and ``reset``, timed inside the same loop. With state
+observations, the same pipeline is timed with the physics taken out (the composer env's
+``step`` returns a stored time step), for the TorchRL env and for its base env alone.
+
 ``--one-core`` pins the process to one CPU and the software renderer (llvmpipe) to one
 thread. For state observations it also times dm_control's ``physics.step()`` called once
 per physics step against one call for a whole control step: the cost that
@@ -30,7 +35,7 @@ import numpy as np
 import torch
 
 import reshil_envs  # before dm_control: sets MUJOCO_GL
-from reshil.tasks import load, make_env, task_names
+from reshil.tasks import composer_env_of, load, make_env, task_names
 
 
 def free_motion_actions(steps: int) -> np.ndarray:
@@ -59,10 +64,27 @@ def time_raw(task: str, obs: str, image_size: int, actions: np.ndarray,
 
 
 def time_torchrl(task: str, obs: str, image_size: int, actions: np.ndarray,
-                 episode_steps: int, encoder=None) -> float:
+                 episode_steps: int, encoder=None) -> tuple[float, float]:
+    """Steps per second of the TorchRL env, and the microseconds per step spent outside
+    the composer env's own ``step`` and ``reset`` (the TorchRL pipeline's cost, timed in
+    the same loop: less exposed to the machine's noise than a ratio of two loops)."""
     env = make_env(task, seed=0, obs=obs, image_size=image_size, encoder=encoder)
+    composer = composer_env_of(env)
+    inside = [0.0]
+
+    def timed(method):
+        def call(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                inside[0] += time.perf_counter() - start
+        return call
+
+    composer.step, composer.reset = timed(composer.step), timed(composer.reset)
     actions = torch.as_tensor(actions, dtype=torch.float32)
     td = env.reset()
+    inside[0] = 0.0
     start = time.perf_counter()
     for i, action in enumerate(actions):
         if i % episode_steps == 0:
@@ -71,7 +93,31 @@ def time_torchrl(task: str, obs: str, image_size: int, actions: np.ndarray,
         _, td = env.step_and_maybe_reset(td)
     elapsed = time.perf_counter() - start
     env.close()
-    return len(actions) / elapsed
+    return len(actions) / elapsed, (elapsed - inside[0]) / len(actions) * 1e6
+
+
+def time_pipeline_without_physics(task: str, steps: int = 3000) -> tuple[float, float]:
+    """Microseconds per ``step_and_maybe_reset`` with the physics taken out (the composer
+    env's ``step`` returns one stored time step): the TorchRL env of ``make_env``, and its
+    base env (``ComposerEnv``, no transforms). The difference is the transform layer's."""
+    env = make_env(task, seed=0)
+    composer = composer_env_of(env)
+    env.reset()
+    stored = composer.step(np.zeros(composer.action_spec().shape))
+    observation = dict(stored.observation)
+    # a fresh dict each call: TorchRL's reading of a step adds entries to it
+    composer.step = lambda action: stored._replace(observation=dict(observation))
+    timings = []
+    for stepped in (env, env.base_env):
+        td = stepped.reset()
+        action = torch.zeros(stepped.action_spec.shape, dtype=stepped.action_spec.dtype)
+        start = time.perf_counter()
+        for _ in range(steps):
+            td["action"] = action
+            _, td = stepped.step_and_maybe_reset(td)
+        timings.append((time.perf_counter() - start) / steps * 1e6)
+    env.close()
+    return timings[0], timings[1]
 
 
 def time_physics_calls(task: str, control_steps: int = 200) -> tuple[float, float]:
@@ -135,13 +181,16 @@ def time_encode(task: str, image_size: int, encoder, steps: int = 50) -> float:
 
 def measure(task: str, obs: str, args: argparse.Namespace) -> dict:
     actions = free_motion_actions(args.steps)
-    raw, wrapped, ratios = [], [], []
+    raw, wrapped, ratios, pipeline = [], [], [], []
     contacts = 0
     for _ in range(args.repeats):  # interleaved, so both see the same machine load
         rate, touched = time_raw(task, obs, args.image_size, actions, args.episode_steps)
         raw.append(rate)
         contacts += touched
-        wrapped.append(time_torchrl(task, obs, args.image_size, actions, args.episode_steps))
+        rate, outside_us = time_torchrl(task, obs, args.image_size, actions,
+                                        args.episode_steps)
+        wrapped.append(rate)
+        pipeline.append(outside_us)
         ratios.append(wrapped[-1] / raw[-1])
     result = {
         "task": task,
@@ -154,6 +203,7 @@ def measure(task: str, obs: str, args: argparse.Namespace) -> dict:
         "torchrl_over_raw": statistics.median(ratios),
         "torchrl_overhead_ms_per_step": 1e3 * (1 / statistics.median(wrapped)
                                               - 1 / statistics.median(raw)),
+        "torchrl_pipeline_us_per_step": statistics.median(pipeline),
         "steps_in_contact": contacts,
     }
     if obs == "pixels":
@@ -175,10 +225,13 @@ def measure(task: str, obs: str, args: argparse.Namespace) -> dict:
             c / t for t, c in timed)
         # the pixel training env: render, encode, concatenate (what obs=pixels steps)
         trained = [time_torchrl(task, obs, args.image_size, actions, args.episode_steps,
-                                encoder) for _ in range(max(1, args.repeats // 2))]
+                                encoder)[0] for _ in range(max(1, args.repeats // 2))]
         result["pixel_training_env_steps_per_s"] = statistics.median(trained)
         result["pixel_training_env_ms_per_step"] = 1e3 / statistics.median(trained)
     if obs == "state":
+        without = [time_pipeline_without_physics(task) for _ in range(max(1, args.repeats))]
+        result["torchrl_us_per_step_without_physics"] = statistics.median(t for t, _ in without)
+        result["base_env_us_per_step_without_physics"] = statistics.median(b for _, b in without)
         per_call, batched = time_physics_calls(task)
         result["physics_us_per_control_step_one_call_per_physics_step"] = per_call
         result["physics_us_per_control_step_one_call"] = batched
@@ -230,14 +283,16 @@ def main() -> None:
             else:
                 _print(result)
     if not args.json:
-        print("\n| task | obs | raw env steps/s | TorchRL env steps/s | encode ms/step | "
-              "pixel training env steps/s |\n|---|---|---|---|---|---|")
+        print("\n| task | obs | raw env steps/s | TorchRL env steps/s | TorchRL / raw | "
+              "pipeline us/step | encode ms/step | pixel training env steps/s |\n"
+              "|---|---|---|---|---|---|---|---|")
         for r in results:
             obs = r["obs"] + (f" {r['image_size']}x{r['image_size']}" if r["image_size"] else "")
             pixel = (f"{r['encode_ms_per_step']:.1f} | {r['pixel_training_env_steps_per_s']:.0f}"
                      if "encode_ms_per_step" in r else "- | -")
             print(f"| {r['task']} | {obs} | {r['raw_steps_per_s']:.0f} | "
-                  f"{r['torchrl_steps_per_s']:.0f} | {pixel} |")
+                  f"{r['torchrl_steps_per_s']:.0f} | {r['torchrl_over_raw']:.2f} | "
+                  f"{r['torchrl_pipeline_us_per_step']:.0f} | {pixel} |")
 
 
 def _print(result: dict) -> None:
@@ -251,6 +306,8 @@ def _print(result: dict) -> None:
     print(f"  TorchRL env + transforms {result['torchrl_steps_per_s']:8.0f} steps/s (median)")
     print(f"  ratio TorchRL / raw      {result['torchrl_over_raw']:8.2f} "
           f"(+{result['torchrl_overhead_ms_per_step']:.2f} ms per step)")
+    print(f"  TorchRL pipeline         {result['torchrl_pipeline_us_per_step']:8.0f} us per step "
+          f"outside the composer env's step and reset (same loop)")
     if "encode_ms_per_step" in result:
         print(f"  encode one step's {result['cameras']} images ({result['encoder']}): "
               f"{result['encode_ms_per_step']:.1f} ms channels-last, "
@@ -263,6 +320,10 @@ def _print(result: dict) -> None:
         print(f"  one wrist image: {result['ms_per_image_kept_renderer']:.2f} ms with the "
               f"renderer kept, {result['ms_per_image_physics_render']:.2f} ms through "
               f"physics.render")
+    if "torchrl_us_per_step_without_physics" in result:
+        print(f"  physics taken out: {result['torchrl_us_per_step_without_physics']:.0f} us per "
+              f"step for the TorchRL env, {result['base_env_us_per_step_without_physics']:.0f} "
+              f"us for its base env without transforms")
     if "physics_us_per_control_step_one_call" in result:
         print(f"  physics per control step: "
               f"{result['physics_us_per_control_step_one_call_per_physics_step']:.0f} us as "

@@ -30,9 +30,9 @@ import gymnasium  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from dm_control import composer  # noqa: E402
+from tensordict import TensorDict, TensorDictBase  # noqa: E402
 from torchrl.data import Categorical, Unbounded  # noqa: E402
-from torchrl.envs import (CatTensors, Compose, DoubleToFloat, SerialEnv,  # noqa: E402
-                          TransformedEnv)
+from torchrl.envs import CatTensors, Compose, SerialEnv, TransformedEnv  # noqa: E402
 from torchrl.envs.libs.dm_control import DMControlWrapper  # noqa: E402
 
 from reshil import config as _config  # noqa: E402
@@ -118,15 +118,35 @@ class ComposerEnv(DMControlWrapper):
 
     The stock wrapper accepts only ``dm_control.rl.control.Environment`` (a type check) and
     seeds through ``env.task._random``, which composer tasks do not have; composer keeps
-    its generator on the environment. This subclass changes exactly those two things and
-    adds ``success`` and ``failure_reason`` (a ``reshil_envs.FailureReason`` code) to every
+    its generator on the environment. This subclass changes those two things and adds
+    ``success`` and ``failure_reason`` (a ``reshil_envs.FailureReason`` code) to every
     step.
+
+    ``float_dtype`` is the dtype of the float observations, the reward and the action
+    (float64 by default, as the stock wrapper's). ``make_env`` asks for float32: each
+    entry is converted once, in numpy, where a ``DoubleToFloat`` transform would cast
+    every entry again in torch (an extra pass of the transform stack per step).
+
+    A step builds its output directly: every observation entry copied into a tensor of
+    the spec's dtype and shape, without the per-entry ``spec.encode`` of ``GymLikeEnv``
+    (its type dispatch cost more than the copy). The values, keys, dtypes and shapes are
+    the stock path's; a test compares them step by step. ``frame_skip`` is refused: a
+    task's control step already runs its physics substeps.
     """
+
+    def __init__(self, env=None, *, float_dtype: torch.dtype = torch.float64, **kwargs):
+        if not float_dtype.is_floating_point:
+            raise ValueError(f"float_dtype must be a floating dtype, got {float_dtype}")
+        self._float_dtype = float_dtype
+        super().__init__(env=env, **kwargs)
 
     def _check_kwargs(self, kwargs: dict) -> None:
         env = kwargs.get("env")
         if not isinstance(env, composer.Environment):
             raise TypeError(f"env must be a dm_control composer.Environment, got {type(env)}")
+        if self.wrapper_frame_skip != 1:
+            raise ValueError("ComposerEnv takes no frame_skip: a task's control step already "
+                             f"runs its physics substeps (got frame_skip={self.frame_skip})")
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
@@ -142,17 +162,47 @@ class ComposerEnv(DMControlWrapper):
 
     def _make_specs(self, env) -> None:
         super()._make_specs(env)
+        dtype = self._float_dtype
+        if dtype != torch.float64:
+            for key, spec in list(self.observation_spec.items()):
+                if spec.dtype == torch.float64:
+                    self.observation_spec[key] = spec.to(dtype)
+            self.reward_spec = self.reward_spec.to(dtype)
+            self.action_spec = self.action_spec.to(dtype)
         self.observation_spec["success"] = Categorical(
             2, shape=(1,), dtype=torch.bool, device=self.device)
         self.observation_spec["failure_reason"] = Unbounded(
             shape=(1,), dtype=torch.int64, device=self.device)
+        # (numpy dtype, shape) of every entry the composer env observes, for read_obs
+        numpy_dtypes = {torch.float64: np.float64, torch.float32: np.float32,
+                        torch.float16: np.float16, torch.uint8: np.uint8}
+        self._entries = {key: (numpy_dtypes[spec.dtype], tuple(spec.shape))
+                         for key, spec in self.observation_spec.items()
+                         if key not in INFO_KEYS}
 
     def read_obs(self, observations) -> dict:
-        out = super().read_obs(observations)
+        out = {}
+        for key, value in observations.items():
+            dtype, shape = self._entries[key]
+            # np.array copies: composer may reuse its observation buffers at the next step
+            out[key] = torch.from_numpy(np.array(value, dtype=dtype).reshape(shape))
         task = self._env.task
-        out["success"] = torch.tensor([task.success], device=self.device)
-        out["failure_reason"] = torch.tensor([int(task.failure)], device=self.device)
+        out["success"] = torch.tensor([task.success])
+        out["failure_reason"] = torch.tensor([int(task.failure)])
         return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # float64 for the controller, as the stock wrapper's action spec gives it
+        action = tensordict.get(self.action_key).detach().cpu().numpy().astype(np.float64)
+        observation, reward, terminated, truncated, done, _ = self._output_transform(
+            self._env.step(action))
+        out = self.read_obs(observation)
+        out[self.reward_key] = torch.tensor([0.0 if reward is None else reward],
+                                            dtype=self._float_dtype)
+        out["done"] = torch.tensor([done])
+        out["terminated"] = torch.tensor([terminated])
+        out["truncated"] = torch.tensor([truncated])
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
 
 def make_env(
@@ -179,9 +229,8 @@ def make_env(
     ``overrides`` replace fields of the task's settings (e.g. ``time_limit_s=20``).
     """
     raw = load(task, seed=seed, obs=obs, image_size=image_size, **overrides)
-    keys = observation_keys(raw)
-    base = ComposerEnv(raw, device=device)
-    transforms = [DoubleToFloat(in_keys=[*keys, "reward"], in_keys_inv=["action"])]
+    base = ComposerEnv(raw, device=device, float_dtype=torch.float32)
+    transforms = []
     if encoder is not None:
         from reshil.encoder import EncodeImages
 

@@ -6,12 +6,15 @@ import gymnasium
 import numpy as np
 import pytest
 import torch
+from torchrl.envs import CatTensors, Compose, DoubleToFloat, TransformedEnv
+from torchrl.envs.libs.dm_control import DMControlWrapper
 from torchrl.envs.utils import check_env_specs
 
 import reshil  # noqa: F401  (registers the gymnasium ids)
 import reshil_envs
 from reshil import gym_registration
-from reshil.tasks import ComposerEnv, make_env, observation_keys
+from reshil.tasks import (ComposerEnv, load, make_env, observation_keys,
+                          policy_observation_keys)
 
 from conftest import TASKS
 
@@ -65,6 +68,72 @@ def test_torchrl_env_rejects_nan_actions():
 def test_composer_wrapper_refuses_other_environments():
     with pytest.raises(TypeError, match="composer.Environment"):
         ComposerEnv(object())
+
+
+def test_composer_wrapper_refuses_frame_skip():
+    with pytest.raises(ValueError, match="frame_skip"):
+        ComposerEnv(load("peg_in_hole_easy", seed=0), frame_skip=2)
+
+
+class StockComposerEnv(ComposerEnv):
+    """ComposerEnv through the stock wrapper's step and per-entry ``spec.encode``."""
+
+    _step = DMControlWrapper._step
+
+    def read_obs(self, observations):
+        out = DMControlWrapper.read_obs(self, observations)
+        out["success"] = torch.tensor([self._env.task.success])
+        out["failure_reason"] = torch.tensor([int(self._env.task.failure)])
+        return out
+
+
+def stock_make_env(task, seed, obs):
+    """``make_env`` as built on TorchRL's stock path: float64 wrapper, DoubleToFloat,
+    CatTensors."""
+    raw = load(task, seed=seed, obs=obs, time_limit_s=2.0)
+    base = StockComposerEnv(raw, device="cpu")
+    keys = observation_keys(raw)
+    return TransformedEnv(base, Compose(
+        DoubleToFloat(in_keys=[*keys, "reward"], in_keys_inv=["action"]),
+        CatTensors(in_keys=policy_observation_keys(raw, encoded=False),
+                   out_key="observation", sort=False)))
+
+
+def random_rollout(env, steps):
+    torch.manual_seed(0)
+    return env.rollout(steps, break_when_any_done=False)  # episodes of 14 steps: resets
+
+
+@pytest.mark.parametrize("task,obs,steps", [("peg_in_hole_easy", "state", 40),
+                                            ("cable_3cam", "state", 40),
+                                            ("vent_insertion", "pixels", 16)])
+def test_the_lean_step_gives_the_stock_path_s_tensordicts(task, obs, steps):
+    new = random_rollout(make_env(task, seed=3, obs=obs, time_limit_s=2.0), steps)
+    old = random_rollout(stock_make_env(task, seed=3, obs=obs), steps)
+    assert new["next", "done"].any()  # the rollout crosses an automatic reset
+    assert set(new.keys(True, True)) == set(old.keys(True, True))
+    for key in old.keys(True, True):
+        assert new[key].dtype == old[key].dtype, key
+        assert torch.equal(new[key], old[key]), key
+
+
+def test_the_float64_wrapper_keeps_the_stock_wrapper_s_specs():
+    new = ComposerEnv(load("peg_in_hole_easy", seed=0))
+    old = StockComposerEnv(load("peg_in_hole_easy", seed=0))
+    assert new.full_observation_spec == old.full_observation_spec
+    assert new.full_action_spec == old.full_action_spec
+    assert new.full_reward_spec == old.full_reward_spec
+    assert new.action_spec.dtype == torch.float64
+    first, second = random_rollout(new, 5), random_rollout(old, 5)
+    assert set(first.keys(True, True)) == set(second.keys(True, True))
+    for key in second.keys(True, True):
+        assert first[key].dtype == second[key].dtype, key
+        assert torch.equal(first[key], second[key]), key
+
+
+def test_float_dtype_must_be_floating():
+    with pytest.raises(ValueError, match="floating"):
+        ComposerEnv(load("peg_in_hole_easy", seed=0), float_dtype=torch.int64)
 
 
 def test_gymnasium_ids_cover_every_task():
