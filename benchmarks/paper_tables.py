@@ -52,21 +52,27 @@ FROZEN = ("act", "act_100")  # evaluated, not trained: dashed levels in the figu
 CONVERGED = 0.95  # "time to convergence": the first evaluation at or above this success
 
 # The paper's numbers (its Tables I-III and the ablation table), percent and seconds.
+_TASKS = ("peg_in_hole_easy", "peg_in_hole_hard", "vent_insertion", "cable_2cam", "cable_3cam")
+
+
+def _row(*values):
+    return {task: value for task, value in zip(_TASKS, values) if value is not None}
+
+
 PAPER = {
-    "after_10": {"hil_serl": {"peg_in_hole_easy": 90, "peg_in_hole_hard": 30},
-                 "resfit": {"peg_in_hole_easy": 0, "peg_in_hole_hard": 0},
-                 "naive_res_hil": {"peg_in_hole_easy": 12, "peg_in_hole_hard": 0},
-                 "res_hil": {"peg_in_hole_easy": 100, "peg_in_hole_hard": 64}},
-    "final": {"act": {"peg_in_hole_easy": 36, "peg_in_hole_hard": 28},
-              "act_100": {"peg_in_hole_easy": 84, "peg_in_hole_hard": 60},
-              "hil_serl": {"peg_in_hole_easy": 100, "peg_in_hole_hard": 94},
-              "resfit": {"peg_in_hole_easy": 4, "peg_in_hole_hard": 0},
-              "naive_res_hil": {"peg_in_hole_easy": 24, "peg_in_hole_hard": 12},
-              "res_hil": {"peg_in_hole_easy": 100, "peg_in_hole_hard": 96}},
-    "cycle": {"act": {"peg_in_hole_easy": 6.37, "peg_in_hole_hard": 8.17},
-              "act_100": {"peg_in_hole_easy": 2.88, "peg_in_hole_hard": 5.70},
-              "hil_serl": {"peg_in_hole_easy": 2.21, "peg_in_hole_hard": 2.65},
-              "res_hil": {"peg_in_hole_easy": 2.67, "peg_in_hole_hard": 3.40}},
+    "after_10": {"hil_serl": _row(90, 30, 10, 0, 0), "resfit": _row(0, 0, 0, 0, 0),
+                 "naive_res_hil": _row(12, 0, 0, 0, 0), "res_hil": _row(100, 64, 50, 66, 92)},
+    # HIL-SERL's vent: 84 under the strict criterion, 100 counting a lid pushed through
+    "final": {"act": _row(36, 28, 44, 46, 70), "act_100": _row(84, 60, 80, 80, 92),
+              "hil_serl": _row(100, 94, 84, 0, 0), "resfit": _row(4, 0, 0, 0, 0),
+              "naive_res_hil": _row(24, 12, 12, 0, 0), "res_hil": _row(100, 96, 100, 88, 100)},
+    "cycle": {"act": _row(6.37, 8.17, 6.79, 7.40, 9.90),
+              "act_100": _row(2.88, 5.70, 6.00, 6.64, 7.95),
+              "hil_serl": _row(2.21, 2.65, 2.04),
+              "res_hil": _row(2.67, 3.40, 5.98, 7.01, 8.26)},
+    # the cycle-time table's last column: the mean over the five tasks (none for HIL-SERL,
+    # which solves neither cable task)
+    "cycle_average": {"act": 7.73, "act_100": 5.83, "res_hil": 5.46},
     # (success %, minutes to convergence; None: not converged in the paper's 30 minutes)
     "ablation": {"res_hil": (100, 8), "res_hil_no_zero_init": (100, 16),
                  "res_hil_no_shaping": (92, None), "res_hil_no_bc": (20, None)},
@@ -231,16 +237,28 @@ def _cell(values: list[float | None], *, percent: bool, paper=None) -> str:
 
 
 def _table(title: str, tasks: list[str], methods: list[str], value, paper_key: str | None,
-           *, percent: bool = True) -> str:
-    lines = [f"**{title}**", "", "| Method | " + " | ".join(tasks) + " |",
-             "|---|" + "---|" * len(tasks)]
+           *, percent: bool = True, average: bool = False) -> str:
+    """One markdown table, a row per method and a column per task. ``average`` adds the
+    mean over the tasks of the per-task means, for a method with a value on every task
+    (the paper's five-task average beside it when all five are shown)."""
+    average = average and len(tasks) > 1
+    header = [*tasks, "average over these tasks"] if average else tasks
+    lines = [f"**{title}**", "", "| Method | " + " | ".join(header) + " |",
+             "|---|" + "---|" * len(header)]
     for method in methods:
-        cells = []
+        cells, means = [], []
         for task in tasks:
             values = value(task, method)
             paper = PAPER.get(paper_key, {}).get(method, {}).get(task) if paper_key else None
             cells.append(_cell(values, percent=percent, paper=paper) if values is not None
                          else "not run")
+            present = [v for v in values or [] if v is not None]
+            means.append(statistics.mean(present) if present else None)
+        if average:
+            paper = (PAPER.get(f"{paper_key}_average", {}).get(method)
+                     if set(tasks) == set(_TASKS) else None)
+            cells.append(_cell([statistics.mean(means)] if None not in means else [],
+                               percent=percent, paper=paper))
         lines.append(f"| {LABELS.get(method, method)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -271,7 +289,7 @@ def tables(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
         _table("Final success (%); ACT without online fine-tuning", tasks, methods,
                success_final, "final"),
         _table("Cycle time of successful episodes (s), final evaluation", tasks, methods,
-               cycle, "cycle", percent=False),
+               cycle, "cycle", percent=False, average=True),
     ]
     return "\n\n".join(parts)
 

@@ -59,6 +59,30 @@ def test_tables_give_the_right_numbers_from_fixture_csvs(tmp_path):
                                        f"{easy}-intervention_ratio.png"]
 
 
+def test_the_cycle_time_table_averages_over_the_tasks_a_method_has(tmp_path):
+    easy, vent = "peg_in_hole_easy", "vent_insertion"
+    for seed, cycle in [(0, 1.5), (1, 2.5)]:  # easy: mean 2.0
+        _fixture_run(tmp_path, easy, "res_hil", seed, [1.0] * 11, cycles=[None] * 10 + [cycle])
+    _fixture_run(tmp_path, vent, "res_hil", 0, [1.0] * 11, cycles=[None] * 10 + [5.0])
+    _fixture_run(tmp_path, easy, "hil_serl", 0, [1.0] * 11, cycles=[None] * 10 + [1.0])
+    data = paper_tables.load(tmp_path, [easy, vent], ["res_hil", "hil_serl"], [0, 1])
+    text = paper_tables.tables(data, [easy, vent], ["res_hil", "hil_serl"])
+    cycle_table = text.split("**Cycle time")[1]
+    assert f"| Method | {easy} | {vent} | average over these tasks |" in cycle_table
+    # (2.0 + 5.0) / 2; the paper's five-task average only when all five tasks are shown
+    assert "| Res-HIL | 2.00 [paper 2.67] | 5.00 [paper 5.98] | 3.50 |" in cycle_table
+    assert "| HIL-SERL | 1.00 [paper 2.21] | not run | - |" in cycle_table
+    single = paper_tables.tables(data, [easy], ["res_hil"])
+    assert "average" not in single
+
+
+def test_the_paper_s_five_task_average_is_the_mean_of_its_row():
+    for method, average in paper_tables.PAPER["cycle_average"].items():
+        row = paper_tables.PAPER["cycle"][method]
+        assert len(row) == 5
+        assert abs(sum(row.values()) / 5 - average) < 0.01, method
+
+
 def test_an_unconverged_variant_shows_its_budget(tmp_path):
     _fixture_run(tmp_path, "peg_in_hole_easy", "res_hil_no_bc", 0, [0.2] * 11)
     data = paper_tables.load(tmp_path, ["peg_in_hole_easy"], ["res_hil_no_bc"], [0])
