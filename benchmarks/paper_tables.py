@@ -63,6 +63,7 @@ PAPER = {
     "after_10": {"hil_serl": _row(90, 30, 10, 0, 0), "resfit": _row(0, 0, 0, 0, 0),
                  "naive_res_hil": _row(12, 0, 0, 0, 0), "res_hil": _row(100, 64, 50, 66, 92)},
     # HIL-SERL's vent: 84 under the strict criterion, 100 counting a lid pushed through
+    # (the footnote; "final_lenient")
     "final": {"act": _row(36, 28, 44, 46, 70), "act_100": _row(84, 60, 80, 80, 92),
               "hil_serl": _row(100, 94, 84, 0, 0), "resfit": _row(4, 0, 0, 0, 0),
               "naive_res_hil": _row(24, 12, 12, 0, 0), "res_hil": _row(100, 96, 100, 88, 100)},
@@ -73,6 +74,7 @@ PAPER = {
     # the cycle-time table's last column: the mean over the five tasks (none for HIL-SERL,
     # which solves neither cable task)
     "cycle_average": {"act": 7.73, "act_100": 5.83, "res_hil": 5.46},
+    "final_lenient": {"hil_serl": {"vent_insertion": 100}},
     # (success %, minutes to convergence; None: not converged in the paper's 30 minutes)
     "ablation": {"res_hil": (100, 8), "res_hil_no_zero_init": (100, 16),
                  "res_hil_no_shaping": (92, None), "res_hil_no_bc": (20, None)},
@@ -278,6 +280,10 @@ def tables(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
         rows = pick(task, method, lambda r: r[-1])
         return None if rows is None else [r["success_rate"] for r in rows]
 
+    def lenient_final(task, method):
+        rows = pick(task, method, lambda r: r[-1])
+        return None if rows is None else [r.get("success_rate_lenient") for r in rows]
+
     def cycle(task, method):
         rows = pick(task, method, lambda r: r[-1])
         return None if rows is None else [r["mean_cycle_time_s"] for r in rows]
@@ -291,6 +297,11 @@ def tables(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
         _table("Cycle time of successful episodes (s), final evaluation", tasks, methods,
                cycle, "cycle", percent=False, average=True),
     ]
+    lenient = [task for task in tasks if task == "vent_insertion"]
+    if lenient:  # "-": a run from before the metric existed
+        parts.append(_table("Final success counting a lid pushed through the opening (%), "
+                            "the paper's footnote", lenient, trained, lenient_final,
+                            "final_lenient"))
     return "\n\n".join(parts)
 
 

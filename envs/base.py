@@ -75,6 +75,9 @@ class InsertionTask(composer.Task, abc.ABC):
     """
 
     approach_via_point = True
+    # Whether the task reports a looser success criterion beside its own
+    # (``lenient_success``; the vent's counts a lid pushed through the opening).
+    has_lenient_success = False
 
     def __init__(
         self,
@@ -274,6 +277,16 @@ class InsertionTask(composer.Task, abc.ABC):
             self.failure = FailureReason.TASK
         elif self.steps >= self.max_steps:
             self.failure = FailureReason.TIME_LIMIT
+
+    @property
+    def lenient_success(self) -> bool:
+        """Success, or a task failure that the task's looser criterion counts (only
+        meaningful where ``has_lenient_success``)."""
+        return self.success or (self.failure == FailureReason.TASK
+                                and self._lenient_task_failure())
+
+    def _lenient_task_failure(self) -> bool:
+        return False
 
     def get_reward(self, physics) -> float:
         if self.success:

@@ -195,6 +195,8 @@ OPENING_HALF_M = (LID_HALF_LENGTH_M + VENT_CLEARANCE_M, LID_HALF_WIDTH_M + VENT_
 class VentInsertion(InsertionTask):
     """The vent task; see the module docstring for its rules and observations."""
 
+    has_lenient_success = True  # a lid pushed through counts (``_lenient_task_failure``)
+
     def __init__(self, settings: VentSettings = VentSettings()) -> None:
         super().__init__(time_limit_s=settings.time_limit_s, jam_force_n=settings.jam_force_n,
                          jam_steps=settings.jam_steps, controller=settings.controller)
@@ -307,6 +309,13 @@ class VentInsertion(InsertionTask):
     def _pushed_through(self, physics) -> bool:
         depth = max(self.corners_in_vent_frame(physics, e)[:, 2].max() for e in "ab")
         return bool(depth > PANEL_THICKNESS_M + self.settings.through_margin_m)
+
+    def _lenient_task_failure(self) -> bool:
+        # The paper's footnote: HIL-SERL "reaches 100% if insertions in which the lid is
+        # pushed through the opening without following the prescribed insertion sequence
+        # are counted as successful". The other order failures leave the lid in the
+        # opening's edge or flat in it, not through it: they still fail.
+        return self.failure_detail == "pushed through"
 
     def _check_task_failure(self, physics) -> bool:
         a, b = self._edge_in_since["a"], self._edge_in_since["b"]

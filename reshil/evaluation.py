@@ -23,24 +23,33 @@ if TYPE_CHECKING:
 
 def evaluate_actor(setup: Setup, *, residual: bool = True) -> dict:
     """Success rate, mean cycle time (successes, s at 7 Hz) and mean |a_res| of the actor
-    without exploration noise and without the operator, on ``setup.eval_configs``.
-    ``residual=False`` evaluates the base policy alone (a zero residual).
+    without exploration noise and without the operator, on ``setup.eval_configs``; and the
+    success rate under the task's looser criterion where the evaluation env writes one
+    (``setup.lenient_success_key``; None elsewhere). ``residual=False`` evaluates the base
+    policy alone (a zero residual).
 
     A batched ``eval_env`` (``evaluation.batch`` > 1) runs the configurations in waves of its
     batch size, one per sub-env, stepping only the sub-envs whose episode is still going
     (TorchRL's partial steps); an unbatched one runs them one after another."""
     episodes = _batched_episodes if setup.eval_env.batch_size else _episodes
     act = _evaluation_policy(setup, residual=residual)
-    successes, cycle_steps, residual_sum, residual_count = 0, [], 0.0, 0
+    successes, lenient, cycle_steps, residual_sum, residual_count = 0, 0, [], 0.0, 0
+    lenient_known = False
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for success, steps, abs_residual_sum, residual_entries in episodes(setup, act):
+        for success, lenient_success, steps, abs_residual_sum, residual_entries in \
+                episodes(setup, act):
             if success:
                 successes += 1
                 cycle_steps.append(steps)
+            if lenient_success is not None:
+                lenient_known = True
+                lenient += lenient_success
             residual_sum += abs_residual_sum
             residual_count += residual_entries
     known = setup.success_key is not None
     return {"success_rate": successes / len(setup.eval_configs) if known else None,
+            "success_rate_lenient": (lenient / len(setup.eval_configs) if lenient_known
+                                     else None),
             "mean_cycle_time_s": (float(np.mean(cycle_steps)) / CONTROL_HZ
                                   if cycle_steps else None),
             "mean_abs_residual": residual_sum / max(residual_count, 1)}
@@ -60,22 +69,28 @@ def _evaluation_policy(setup: Setup, *, residual: bool = True) -> Callable:
     return act
 
 
+def _flag(td: TensorDictBase, key) -> torch.Tensor | None:
+    """A success flag of ``td`` (None for no key, or where the env writes none)."""
+    return None if key is None else td.get(key, None)
+
+
 def _episodes(setup: Setup, act: Callable):
-    """(success, steps, sum of |a_res|, entries of a_res) of each evaluation episode, one
-    after another."""
+    """(success, lenient success or None, steps, sum of |a_res|, entries of a_res) of each
+    evaluation episode, one after another."""
     for config in setup.eval_configs:
         setup.set_configs([config])
         rollout = setup.eval_env.rollout(max_steps=100_000, policy=act, auto_reset=True,
                                          break_when_any_done=True)
         residuals = rollout.get(keys.ACTION_RESIDUAL)
         success = setup.success_key is not None and bool(rollout[-1][setup.success_key])
-        yield (success, rollout.shape[0],
+        lenient = _flag(rollout[-1], setup.lenient_success_key)
+        yield (success, None if lenient is None else bool(lenient), rollout.shape[0],
                float(residuals.abs().sum()), residuals.numel())
 
 
 def _batched_episodes(setup: Setup, act: Callable, max_steps: int = 100_000):
-    """(success, steps, sum of |a_res|, entries of a_res) of each evaluation episode, a
-    wave of episodes side by side: one per sub-env, a finished one no longer stepped (its
+    """(success, lenient success or None, steps, sum of |a_res|, entries of a_res) of each
+    evaluation episode, a wave of episodes side by side: one per sub-env, a finished one no longer stepped (its
     ``_step`` is False)."""
     env = setup.eval_env
     size = env.batch_size[0]
@@ -86,6 +101,7 @@ def _batched_episodes(setup: Setup, act: Callable, max_steps: int = 100_000):
         active = torch.arange(size) < len(wave)  # a short last wave leaves sub-envs idle
         steps = torch.zeros(size, dtype=torch.long)
         success = torch.zeros(size, dtype=torch.bool)
+        lenient, lenient_known = torch.zeros(size, dtype=torch.bool), False
         abs_residual = torch.zeros(size, dtype=torch.float64)
         td = env.reset()
         for _ in range(max_steps):
@@ -98,6 +114,10 @@ def _batched_episodes(setup: Setup, act: Callable, max_steps: int = 100_000):
             done = td.get(("next", keys.DONE)).reshape(-1) & active
             if setup.success_key is not None:
                 success |= td.get(setup.success_key).reshape(-1) & done
+            flag = _flag(td, setup.lenient_success_key)
+            if flag is not None:
+                lenient_known = True
+                lenient |= flag.reshape(-1) & done
             active &= ~done
             if not active.any():
                 break
@@ -106,8 +126,8 @@ def _batched_episodes(setup: Setup, act: Callable, max_steps: int = 100_000):
             raise RuntimeError(f"evaluation episodes still running after {max_steps} steps")
         width = td.get(keys.ACTION_RESIDUAL).shape[-1]
         for row in range(len(wave)):
-            yield (bool(success[row]), int(steps[row]), float(abs_residual[row]),
-                   int(steps[row]) * width)
+            yield (bool(success[row]), bool(lenient[row]) if lenient_known else None,
+                   int(steps[row]), float(abs_residual[row]), int(steps[row]) * width)
 
 
 def film_actor(setup: Setup, out: str | pathlib.Path, *, episodes: int,

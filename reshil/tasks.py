@@ -45,7 +45,9 @@ if CONTROL_HZ != _config.CONTROL_HZ:
 
 OBSERVATION_KEY = "observation"
 PROPRIOCEPTION_KEY = "proprioception"  # a batched pixel env's flat proprioception, briefly
-INFO_KEYS = ("success", "failure_reason")  # written next to the observation, not inside it
+# written next to the observation, not inside it; "lenient_success" only by a task with a
+# looser success criterion beside its own (the vent's: a lid pushed through counts)
+INFO_KEYS = ("success", "failure_reason", "lenient_success")
 
 
 def task_names() -> list[str]:
@@ -120,7 +122,8 @@ class ComposerEnv(DMControlWrapper):
     seeds through ``env.task._random``, which composer tasks do not have; composer keeps
     its generator on the environment. This subclass changes those two things and adds
     ``success`` and ``failure_reason`` (a ``reshil_envs.FailureReason`` code) to every
-    step.
+    step, and ``lenient_success`` on a task that has a looser criterion beside its own
+    (``task.has_lenient_success``: the vent's, where a lid pushed through counts).
 
     ``float_dtype`` is the dtype of the float observations, the reward and the action
     (float64 by default, as the stock wrapper's). ``make_env`` asks for float32: each
@@ -173,6 +176,10 @@ class ComposerEnv(DMControlWrapper):
             2, shape=(1,), dtype=torch.bool, device=self.device)
         self.observation_spec["failure_reason"] = Unbounded(
             shape=(1,), dtype=torch.int64, device=self.device)
+        self._lenient = bool(env.task.has_lenient_success)
+        if self._lenient:
+            self.observation_spec["lenient_success"] = Categorical(
+                2, shape=(1,), dtype=torch.bool, device=self.device)
         # (numpy dtype, shape) of every entry the composer env observes, for read_obs
         numpy_dtypes = {torch.float64: np.float64, torch.float32: np.float32,
                         torch.float16: np.float16, torch.uint8: np.uint8}
@@ -189,6 +196,8 @@ class ComposerEnv(DMControlWrapper):
         task = self._env.task
         out["success"] = torch.tensor([task.success])
         out["failure_reason"] = torch.tensor([int(task.failure)])
+        if self._lenient:
+            out["lenient_success"] = torch.tensor([task.lenient_success])
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -70,6 +70,9 @@ class Setup:
       success_key: the evaluation env's success flag, read at each episode's last step
         (reshil's tasks write ``("next", "success")``); None for a task with none, whose
         ``success_rate`` and ``mean_cycle_time_s`` are then empty.
+      lenient_success_key: a looser success flag, read likewise where the evaluation env
+        writes it (reshil's vent writes ``("next", "lenient_success")``: a lid pushed through
+        counts); ``success_rate_lenient`` is empty where it does not.
       episode_start: None for a collection env whose episode cannot be replayed: a resumed
         run then starts a new episode at the checkpoint (as async mode does).
     """
@@ -88,6 +91,7 @@ class Setup:
     make_env: Callable[[], EnvBase] | None = None
     episode_start: Callable[[], dict[str, tuple]] | None = None
     success_key: tuple | str | None = ("next", "success")
+    lenient_success_key: tuple | str | None = ("next", "lenient_success")
     base_files: dict = dataclasses.field(default_factory=dict)
 
 

@@ -61,13 +61,16 @@ def test_batched_evaluation_matches_the_sequential_one(tiny):
     one_by_one = list(evaluation._episodes(sequential, evaluation._evaluation_policy(sequential)))
     side_by_side = list(evaluation._batched_episodes(batched, evaluation._evaluation_policy(batched)))
     assert len(one_by_one) == len(side_by_side) == 5
-    for (s1, n1, r1, c1), (s2, n2, r2, c2) in zip(one_by_one, side_by_side):
+    for (s1, l1, n1, r1, c1), (s2, l2, n2, r2, c2) in zip(one_by_one, side_by_side):
         assert (s1, n1, c1) == (s2, n2, c2)
+        assert l1 is None and l2 is None  # the peg task has no looser criterion
         assert r1 == pytest.approx(r2, rel=1e-6)
     # The episodes are not all alike: the check above compares different lengths.
-    assert len({steps for _, steps, _, _ in one_by_one}) > 1
-    summary = evaluation.evaluate_actor(batched)
-    assert summary == pytest.approx(evaluation.evaluate_actor(sequential), rel=1e-6)
+    assert len({steps for _, _, steps, _, _ in one_by_one}) > 1
+    summary, expected = evaluation.evaluate_actor(batched), evaluation.evaluate_actor(sequential)
+    assert summary["success_rate_lenient"] is None and expected["success_rate_lenient"] is None
+    del summary["success_rate_lenient"], expected["success_rate_lenient"]
+    assert summary == pytest.approx(expected, rel=1e-6)
 
 
 def test_configs_are_pinned_per_sub_env():
@@ -85,3 +88,33 @@ def test_configs_are_pinned_per_sub_env():
         tasks.set_next_configs(tasks.make_env(TASK, seed=0), configs[:2])
     with pytest.raises(ValueError, match="num_envs must be >= 1"):
         tasks.make_batched_env(TASK, 0)
+
+
+def test_the_evaluation_counts_a_lid_pushed_through_as_a_lenient_success():
+    """The vent's looser criterion reaches ``evaluate_actor``: an actor that pushes the lid
+    through once edge A is in fails every episode, and every one counts as lenient."""
+    from test_vent import _config
+
+    module, defaults = recipes.resolve("hil_serl")  # a zero base: the residual is the action
+    config = TrainConfig.from_overrides(["task=vent_insertion", "evaluation.episodes=2",
+                                         "evaluation.batch=1"], defaults)
+    setup = module.build(config, progress=False)
+    setup.eval_configs = [_config(), _config(tcp_offset=(0.01, 0.0, 0.10))]
+    raw = tasks.first_composer_env(setup.eval_env)
+    expert = reshil_envs.make_expert(raw)
+
+    def push_through(observation: torch.Tensor) -> torch.Tensor:
+        if raw.task.steps == 0:
+            expert.reset()
+        if raw.task.edge_in(raw.physics, "a"):
+            action = np.array([0.0, 0.0, -1.0, 0.0, 0.0, 0.0])  # straight down, still tilted
+        else:
+            action = expert()
+        return torch.as_tensor(action, dtype=torch.float32)
+
+    setup.actor = TensorDictModule(push_through, in_keys=[keys.OBSERVATION],
+                                   out_keys=[keys.ACTION_RESIDUAL])
+    result = evaluation.evaluate_actor(setup)
+    assert result["success_rate"] == 0.0
+    assert result["success_rate_lenient"] == 1.0
+    assert raw.task.failure_detail == "pushed through"

@@ -76,6 +76,22 @@ def test_the_cycle_time_table_averages_over_the_tasks_a_method_has(tmp_path):
     assert "average" not in single
 
 
+def test_the_vent_s_lenient_table_reads_its_column(tmp_path):
+    vent = "vent_insertion"
+    _fixture_run(tmp_path, vent, "hil_serl", 0, [0.5] * 11)
+    folder = RunFolder(paper_tables.Run(vent, "hil_serl", 0).folder(tmp_path))
+    rows = folder.read_metrics()
+    rows[-1]["success_rate_lenient"] = 0.9
+    folder.write_metrics(rows)
+    _fixture_run(tmp_path, vent, "res_hil", 0, [0.5] * 11)  # no lenient column: "-"
+    data = paper_tables.load(tmp_path, [vent], ["hil_serl", "res_hil"], [0])
+    text = paper_tables.tables(data, [vent], ["hil_serl", "res_hil"])
+    lenient = text.split("**Final success counting a lid pushed through")[1]
+    assert "| HIL-SERL | 90 [paper 100] |" in lenient
+    assert "| Res-HIL | - |" in lenient
+    assert "pushed through" not in paper_tables.tables(data, ["peg_in_hole_easy"], ["res_hil"])
+
+
 def test_the_paper_s_five_task_average_is_the_mean_of_its_row():
     for method, average in paper_tables.PAPER["cycle_average"].items():
         row = paper_tables.PAPER["cycle"][method]

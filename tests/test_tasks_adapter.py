@@ -84,6 +84,8 @@ class StockComposerEnv(ComposerEnv):
         out = DMControlWrapper.read_obs(self, observations)
         out["success"] = torch.tensor([self._env.task.success])
         out["failure_reason"] = torch.tensor([int(self._env.task.failure)])
+        if self._env.task.has_lenient_success:
+            out["lenient_success"] = torch.tensor([self._env.task.lenient_success])
         return out
 
 

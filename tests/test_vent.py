@@ -48,7 +48,7 @@ def _run(env, policy, config) -> list[tuple[bool, bool]]:
 ])
 def test_a_then_b_is_a_success(vent_env, config):
     edges = _run(vent_env, reshil_envs.make_expert(vent_env), config)
-    assert vent_env.task.success
+    assert vent_env.task.success and vent_env.task.lenient_success
     assert vent_env.task.failure == FailureReason.NONE
     first_a = next(i for i, (a, _) in enumerate(edges) if a)
     first_b = next(i for i, (_, b) in enumerate(edges) if b)
@@ -62,6 +62,7 @@ def test_b_first_is_a_failure(vent_env):
     edges = _run(vent_env, expert, _config())
     assert vent_env.task.failure == FailureReason.TASK and not vent_env.task.success
     assert vent_env.task.failure_detail == "wrong order"
+    assert not vent_env.task.lenient_success  # the lid is not through: still a failure
     assert edges[-1] == (False, True)
     assert vent_env.task.get_reward(vent_env.physics) == -2.0
 
@@ -72,6 +73,7 @@ def test_a_flat_push_is_a_failure(vent_env):
     edges = _run(vent_env, expert, _config())
     assert vent_env.task.failure == FailureReason.TASK and not vent_env.task.success
     assert vent_env.task.failure_detail == "pushed in flat"
+    assert not vent_env.task.lenient_success
     assert edges[-1] == (True, True) and not any(a or b for a, b in edges[:-1])
 
 
@@ -86,6 +88,7 @@ def test_pushing_edge_a_through_the_vent_is_a_failure(vent_env):
 
     edges = _run(vent_env, push_down_once_a_is_in, _config())
     assert task.failure == FailureReason.TASK and task.failure_detail == "pushed through"
+    assert task.lenient_success and not task.success  # the paper's footnote counts it
     assert task.corners_in_vent_frame(physics, "a")[:, 2].max() > PANEL_THICKNESS_M
     assert not edges[-1][1]  # B never went in
 
