@@ -59,6 +59,9 @@ class EpisodeResult:
     failure: FailureReason
     episode_return: float
     takeovers: tuple[str, ...] = ()  # why the operator took control, once per takeover
+    # the task's looser criterion (the vent's: a lid pushed through counts); None where the
+    # task has none
+    lenient_success: bool | None = None
 
     @property
     def cycle_time_s(self) -> float:
@@ -106,4 +109,6 @@ def run_episode(
     task = env.task
     return EpisodeResult(success=bool(task.success), steps=task.steps, human_steps=human_steps,
                          failure=task.failure, episode_return=episode_return,
+                         lenient_success=(bool(task.lenient_success)
+                                          if task.has_lenient_success else None),
                          takeovers=tuple(takeovers))

@@ -378,10 +378,13 @@ def summarise(results: list, **context) -> dict:
     steps = sum(r.steps for r in results)
     failures = collections.Counter(r.failure.name.lower() for r in results if not r.success)
     takeovers = collections.Counter(reason for r in results for reason in r.takeovers)
+    lenient = [r.lenient_success for r in results if r.lenient_success is not None]
     return {
         **context,
         "episodes": len(results),
         "success_rate": len(successes) / len(results),
+        # the task's looser criterion (the vent's: a lid pushed through counts), if it has one
+        "success_rate_lenient": sum(lenient) / len(results) if lenient else None,
         "mean_cycle_time_s": (float(np.mean([r.cycle_time_s for r in successes]))
                               if successes else None),
         "intervention_ratio": sum(r.human_steps for r in results) / steps,

@@ -149,3 +149,27 @@ def test_bad_settings_are_refused():
         reshil_envs.load("vent_insertion", edge_in_depth_m=0.05)
     with pytest.raises(ValueError, match="max_lid_tilt_deg"):
         reshil_envs.load("vent_insertion", max_lid_tilt_deg=-1.0)
+
+
+def test_an_episode_result_and_its_summary_report_the_lenient_criterion(vent_env):
+    from reshil.task_tools import summarise
+
+    expert = reshil_envs.make_expert(vent_env)
+    task, physics = vent_env.task, vent_env.physics
+
+    def push_through(observation):
+        if task.edge_in(physics, "a"):
+            return np.array([0.0, 0.0, -1.0, 0.0, 0.0, 0.0])
+        return expert()
+
+    pushed = reshil_envs.run_episode(vent_env, push_through, config=_config())
+    inserted = reshil_envs.run_episode(vent_env, reshil_envs.make_expert(vent_env),
+                                       config=_config())
+    assert (pushed.success, pushed.lenient_success) == (False, True)
+    assert (inserted.success, inserted.lenient_success) == (True, True)
+    summary = summarise([pushed, inserted])
+    assert (summary["success_rate"], summary["success_rate_lenient"]) == (0.5, 1.0)
+    peg = reshil_envs.load("peg_in_hole_easy", seed=0)
+    assert reshil_envs.run_episode(peg, lambda observation: np.zeros(6)).lenient_success is None
+    assert summarise([reshil_envs.run_episode(peg, lambda o: np.zeros(6))])[
+        "success_rate_lenient"] is None
