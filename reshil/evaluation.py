@@ -90,8 +90,8 @@ def _episodes(setup: Setup, act: Callable):
 
 def _batched_episodes(setup: Setup, act: Callable, max_steps: int = 100_000):
     """(success, lenient success or None, steps, sum of |a_res|, entries of a_res) of each
-    evaluation episode, a wave of episodes side by side: one per sub-env, a finished one no longer stepped (its
-    ``_step`` is False)."""
+    evaluation episode, a wave of episodes side by side: one per sub-env, a finished one no
+    longer stepped (its ``_step`` is False)."""
     env = setup.eval_env
     size = env.batch_size[0]
     configs = setup.eval_configs

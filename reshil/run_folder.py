@@ -48,8 +48,8 @@ POLICY_FORMAT = "reshil-residual-1"
 
 METRIC_COLUMNS = [
     "transitions", "simulated_minutes", "wall_s", "updates", "episodes",
-    "success_rate", "success_rate_lenient", "mean_cycle_time_s", "intervention_ratio", "intervention_ratio_window",
-    "episodes_window", "taken_over_window", "mean_abs_residual", "loss_qvalue", "loss_actor",
+    "success_rate", "success_rate_lenient", "mean_cycle_time_s", "intervention_ratio",
+    "intervention_ratio_window", "episodes_window", "taken_over_window", "mean_abs_residual", "loss_qvalue", "loss_actor",
     "loss_actor_rl", "loss_actor_residual", "loss_actor_bc", "loss_alpha", "alpha",
 ]
 

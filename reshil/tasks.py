@@ -181,9 +181,8 @@ class ComposerEnv(DMControlWrapper):
             self.observation_spec["lenient_success"] = Categorical(
                 2, shape=(1,), dtype=torch.bool, device=self.device)
         # (numpy dtype, shape) of every entry the composer env observes, for read_obs
-        numpy_dtypes = {torch.float64: np.float64, torch.float32: np.float32,
-                        torch.float16: np.float16, torch.uint8: np.uint8}
-        self._entries = {key: (numpy_dtypes[spec.dtype], tuple(spec.shape))
+        self._entries = {key: (torch.empty((), dtype=spec.dtype).numpy().dtype,
+                               tuple(spec.shape))
                          for key, spec in self.observation_spec.items()
                          if key not in INFO_KEYS}
 
