@@ -70,7 +70,7 @@ def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: i
                                   encoder=encoder)
     result = {**summary, "n_demos": n_demos, "train_seed": seed, "iterations": iterations,
               "observation": observation,
-              "libraries": reshil.library_versions(),
+              "libraries": reshil.library_versions(), "provenance": reshil.provenance(),
               "collect_s": collected - start, "pretrain_s": trained - collected,
               "eval_s": time.perf_counter() - trained}
     files.atomic_write_json(result_file, result)

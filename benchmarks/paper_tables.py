@@ -162,18 +162,55 @@ def run_grid(runs: list[Run], out: pathlib.Path, overrides: list[str], *, worker
 
 # ---------------------------------------------------------------------------- tables
 
+Runs = dict[int, list[dict]]  # one method on one task: each finished seed's metric rows
+
+
 def load(out: pathlib.Path, tasks: list[str], methods: list[str],
-         seeds: list[int]) -> dict[tuple[str, str], list[list[dict]]]:
-    """The metric rows of every finished run, by (task, method), one list per seed."""
-    found: dict[tuple[str, str], list[list[dict]]] = {}
+         seeds: list[int]) -> dict[tuple[str, str], Runs]:
+    """The metric rows of every finished run, by (task, method), then by seed."""
+    found: dict[tuple[str, str], Runs] = {}
     for task in tasks:
         for method in methods:
             for seed in seeds:
                 run_dir = Run(task, method, seed).folder(out)
                 if status(run_dir) == "done":
-                    found.setdefault((task, method), []).append(
-                        RunFolder(run_dir).read_metrics())
+                    found.setdefault((task, method), {})[seed] = \
+                        RunFolder(run_dir).read_metrics()
     return found
+
+
+def provenance(out: pathlib.Path, tasks: list[str], methods: list[str],
+               seeds: list[int]) -> str:
+    """Which commits, dates and machines the finished runs ran at, from their config.json
+    (start and resumes); runs from before reshil recorded it are counted apart."""
+    commits, dates, machines, unrecorded = set(), set(), set(), 0
+    for task in tasks:
+        for method in methods:
+            for seed in seeds:
+                run_dir = Run(task, method, seed).folder(out)
+                if status(run_dir) != "done":
+                    continue
+                record = RunFolder(run_dir).read_config().get("provenance")
+                parts = [] if record is None else [record["started"], *record["resumed"]]
+                parts = [part for part in parts if part is not None]
+                if not parts:
+                    unrecorded += 1
+                for part in parts:
+                    commit = (part["commit"] or "no git checkout")[:7]
+                    commits.add(commit + (" (modified)" if part["tree"] == "modified" else ""))
+                    dates.add(part["utc"][:10])
+                    machine = part["machine"]
+                    machines.add(f"{machine['cpu']}, {machine['cores']} cores")
+    if not commits and not unrecorded:
+        return "none finished"
+    said = []
+    if commits:
+        said.append(f"commits {', '.join(sorted(commits))}; dates {', '.join(sorted(dates))}; "
+                    f"machines: {'; '.join(sorted(machines))}")
+    if unrecorded:
+        said.append(f"{unrecorded} run(s) from before config.json recorded this (their "
+                    "folder's README says where they ran)")
+    return ". ".join(said)
 
 
 def observation_modes(out: pathlib.Path, tasks: list[str], methods: list[str],
@@ -222,17 +259,21 @@ def spread_curve(runs: list[list[dict]], column: str
     return curve
 
 
-def _cell(values: list[float | None], *, percent: bool, paper=None) -> str:
-    present = [v for v in values if v is not None]
-    if not present:
-        shown = "-"
-    elif percent:
-        scaled = [100 * v for v in present]
-        shown = f"{statistics.mean(scaled):.0f}"
-        if len(scaled) > 1:
-            shown += f" ({min(scaled):.0f}-{max(scaled):.0f})"
-    else:
-        shown = f"{statistics.mean(present):.2f}"
+def _number(value: float | None, *, percent: bool) -> str:
+    return "-" if value is None else f"{100 * value:.0f}" if percent else f"{value:.2f}"
+
+
+def _cell(values: dict[int, float | None], *, percent: bool, paper=None) -> str:
+    """The mean over the seeds that have a value, then each seed's value ("-": none, e.g.
+    a cycle time with no success), then the paper's."""
+    def show(value):
+        return _number(value, percent=percent)
+
+    present = [v for v in values.values() if v is not None]
+    shown = show(statistics.mean(present)) if present else "-"
+    if values:
+        shown += " (" + ", ".join(f"s{seed} {show(value)}" for seed, value in
+                                  sorted(values.items())) + ")"
     if paper is not None:
         shown += f" [paper {paper}]"
     return shown
@@ -254,39 +295,44 @@ def _table(title: str, tasks: list[str], methods: list[str], value, paper_key: s
             paper = PAPER.get(paper_key, {}).get(method, {}).get(task) if paper_key else None
             cells.append(_cell(values, percent=percent, paper=paper) if values is not None
                          else "not run")
-            present = [v for v in values or [] if v is not None]
+            present = [v for v in (values or {}).values() if v is not None]
             means.append(statistics.mean(present) if present else None)
         if average:
             paper = (PAPER.get(f"{paper_key}_average", {}).get(method)
                      if set(tasks) == set(_TASKS) else None)
-            cells.append(_cell([statistics.mean(means)] if None not in means else [],
-                               percent=percent, paper=paper))
+            average_cell = _number(None if None in means else statistics.mean(means),
+                                   percent=percent)
+            cells.append(average_cell + ("" if paper is None else f" [paper {paper}]"))
         lines.append(f"| {LABELS.get(method, method)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def tables(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
-           methods: list[str]) -> str:
-    """The paper's tables as markdown: mean over seeds (min-max), the paper's in brackets."""
-    def pick(task, method, select):
-        runs = data.get((task, method))
-        return [select(rows) for rows in runs] if runs else None
+def _per_seed(data: dict[tuple[str, str], Runs], task: str, method: str,
+              select) -> dict[int, float | None] | None:
+    """``select(rows)`` of each finished seed of ``method`` on ``task``; None: none ran."""
+    runs = data.get((task, method))
+    return {seed: select(rows) for seed, rows in runs.items()} if runs else None
 
+
+def _at_10(rows: list[dict]) -> float | None:
+    row = at_minutes(rows, 10.0)
+    return None if row is None else row["success_rate"]
+
+
+def tables(data: dict[tuple[str, str], Runs], tasks: list[str], methods: list[str]) -> str:
+    """The paper's tables as markdown: mean over seeds, each seed's value, the paper's in
+    brackets."""
     def success_10(task, method):
-        rows = pick(task, method, lambda r: at_minutes(r, 10.0))
-        return None if rows is None else [None if r is None else r["success_rate"] for r in rows]
+        return _per_seed(data, task, method, _at_10)
 
     def success_final(task, method):
-        rows = pick(task, method, lambda r: r[-1])
-        return None if rows is None else [r["success_rate"] for r in rows]
+        return _per_seed(data, task, method, lambda rows: rows[-1]["success_rate"])
 
     def lenient_final(task, method):
-        rows = pick(task, method, lambda r: r[-1])
-        return None if rows is None else [r.get("success_rate_lenient") for r in rows]
+        return _per_seed(data, task, method, lambda rows: rows[-1].get("success_rate_lenient"))
 
     def cycle(task, method):
-        rows = pick(task, method, lambda r: r[-1])
-        return None if rows is None else [r["mean_cycle_time_s"] for r in rows]
+        return _per_seed(data, task, method, lambda rows: rows[-1]["mean_cycle_time_s"])
 
     trained = [m for m in methods if m not in FROZEN]
     parts = [
@@ -305,14 +351,88 @@ def tables(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
     return "\n\n".join(parts)
 
 
-def convergence_minutes(runs: list[list[dict]]) -> float | None:
+ONLINE = ("hil_serl", "resfit", "naive_res_hil", "res_hil")  # the tables' trained methods
+CABLE_TASKS = ("cable_2cam", "cable_3cam")
+
+
+def _best_after_10(rows):
+    res_hil, others = _at_10(rows["res_hil"]), [_at_10(rows[m]) for m in ONLINE if m != "res_hil"]
+    return None if None in (res_hil, *others) else res_hil >= max(others)
+
+
+def _at_or_above_act_100(rows):
+    return rows["res_hil"][-1]["success_rate"] >= rows["act_100"][-1]["success_rate"]
+
+
+def _hil_serl_fails(rows):
+    return rows["hil_serl"][-1]["success_rate"] == 0.0
+
+
+def _fewer_interventions(rows):
+    return rows["res_hil"][-1]["intervention_ratio"] < rows["hil_serl"][-1]["intervention_ratio"]
+
+
+def _faster_than_its_base(rows):
+    final, base = rows["res_hil"][-1]["mean_cycle_time_s"], rows["res_hil"][0]["mean_cycle_time_s"]
+    # no success at the end: no cycle time, so not below; a base with no success has none to
+    # compare with (None: cannot tell)
+    return None if base is None else final is not None and final < base
+
+
+# The paper's claims as checks of one seed: (claim, the tasks it speaks of (None: all), the
+# methods whose same-seed runs it reads, holds(rows by method) -> True / False / None).
+CLAIMS = [
+    ("Res-HIL at or above every other online method after 10 minutes", None, ONLINE,
+     _best_after_10),
+    ("Res-HIL's final success at or above ACT (100 demos)", None, ("res_hil", "act_100"),
+     _at_or_above_act_100),
+    ("HIL-SERL fails the cable tasks (final success 0%)", CABLE_TASKS, ("hil_serl",),
+     _hil_serl_fails),
+    ("Res-HIL's intervention ratio over the run below HIL-SERL's", None,
+     ("res_hil", "hil_serl"), _fewer_interventions),
+    ("Res-HIL's final cycle time below its ACT-20 base's (its run's 0-minute evaluation)",
+     None, ("res_hil",), _faster_than_its_base),
+]
+
+
+def claims_table(data: dict[tuple[str, str], Runs], tasks: list[str],
+                 seeds: list[int]) -> str:
+    """Whether each of the paper's claims holds, per task and per seed: a seed's check
+    reads the same seed's run of every method it compares ("not run": one is missing;
+    "n/a": the claim does not speak of the task)."""
+    lines = ["**The paper's claims, per seed** (seed s of each method compared; \"?\": "
+             "cannot tell)", "", "| Claim | " + " | ".join(tasks) + " |",
+             "|---|" + "---|" * len(tasks)]
+    for claim, about, needs, holds in CLAIMS:
+        cells = []
+        for task in tasks:
+            if about is not None and task not in about:
+                cells.append("n/a")
+                continue
+            verdicts = {}
+            for seed in seeds:
+                runs = {m: data.get((task, m), {}).get(seed) for m in needs}
+                if None in runs.values():
+                    verdicts[seed] = "not run"
+                    continue
+                verdict = holds(runs)
+                verdicts[seed] = "?" if verdict is None else "yes" if verdict else "no"
+            known = [v for v in verdicts.values() if v in ("yes", "no")]
+            per_seed = ", ".join(f"s{seed} {v}" for seed, v in verdicts.items())
+            cells.append(f"{known.count('yes')} of {len(known)} ({per_seed})"
+                         if known else "not run")
+        lines.append(f"| {claim} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def convergence_minutes(runs: Runs) -> float | None:
     """The first evaluation at which the seed-mean success reaches 95%, in minutes."""
-    return next((minutes for minutes, success in mean_curve(runs, "success_rate")
+    return next((minutes for minutes, success in mean_curve(list(runs.values()),
+                                                            "success_rate")
                  if success >= CONVERGED), None)
 
 
-def ablation_table(data: dict[tuple[str, str], list[list[dict]]], task: str,
-                   variants: list[str]) -> str:
+def ablation_table(data: dict[tuple[str, str], Runs], task: str, variants: list[str]) -> str:
     lines = [f"**Component ablation on {task}**", "",
              "| Variant | Final success (%) | Time to convergence (>= 95%) | Paper |",
              "|---|---|---|---|"]
@@ -324,15 +444,16 @@ def ablation_table(data: dict[tuple[str, str], list[list[dict]]], task: str,
         if not runs:
             lines.append(f"| {LABELS.get(variant, variant)} | not run | not run | {paper} |")
             continue
-        budget = runs[0][-1]["simulated_minutes"]
+        budget = next(iter(runs.values()))[-1]["simulated_minutes"]
         minutes = convergence_minutes(runs)
         shown = f"{minutes:g}m" if minutes is not None else f">{budget:g}m (not converged)"
-        final = _cell([rows[-1]["success_rate"] for rows in runs], percent=True)
+        final = _cell({seed: rows[-1]["success_rate"] for seed, rows in runs.items()},
+                      percent=True)
         lines.append(f"| {LABELS.get(variant, variant)} | {final} | {shown} | {paper} |")
     return "\n".join(lines)
 
 
-def figures(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
+def figures(data: dict[tuple[str, str], Runs], tasks: list[str],
             methods: list[str], folder: pathlib.Path) -> list[pathlib.Path]:
     """Success rate and intervention ratio against simulated minutes, per task: each
     method's mean over seeds, shaded from its lowest to its highest seed; the frozen
@@ -353,7 +474,7 @@ def figures(data: dict[tuple[str, str], list[list[dict]]], tasks: list[str],
                 runs = data.get((task, method))
                 if not runs:
                     continue
-                curve = spread_curve(runs, column)
+                curve = spread_curve(list(runs.values()), column)
                 if not curve:
                     continue
                 if method in FROZEN:
@@ -428,8 +549,10 @@ def main(argv: list[str] | None = None) -> int:
         text = "\n\n".join(ablation_table(data, task, methods) for task in tasks)
     else:
         text = tables(data, tasks, methods)
+        if set(ONLINE) | {"act_100"} <= set(methods):
+            text += "\n\n" + claims_table(data, tasks, args.seeds)
     text = (f"Observations: {observation_modes(out, tasks, methods, args.seeds)}.\n\n"
-            + text)
+            f"Runs: {provenance(out, tasks, methods, args.seeds)}.\n\n" + text)
     (out / f"tables-{args.grid}.md").parent.mkdir(parents=True, exist_ok=True)
     files.atomic_write_text(out / f"tables-{args.grid}.md", text + "\n")
     paths = figures(data, tasks, methods, out / "figures" / args.grid)

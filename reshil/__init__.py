@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import datetime
 import importlib.metadata
+import os
+import pathlib
 import platform
+import subprocess
 
 from reshil import gym_registration
 
@@ -24,6 +28,39 @@ def library_versions() -> dict[str, str]:
         except importlib.metadata.PackageNotFoundError:
             versions[name] = "not installed"
     return versions
+
+
+def provenance() -> dict:
+    """Where and when a result is being made: the UTC time, the machine (CPU model, core
+    count, system) and, for reshil run from a git checkout, its commit and whether the
+    checkout's tracked files differ from it (``commit`` and ``tree`` are None for an
+    installed copy). Recorded in every run's config.json, so a table built from runs can
+    say which commit, date and machine gave each."""
+    source = pathlib.Path(__file__).resolve().parent
+    commit = tree = None
+    try:
+        commit = subprocess.run(["git", "-C", str(source), "rev-parse", "HEAD"], check=True,
+                                capture_output=True, text=True, timeout=10).stdout.strip()
+        changes = subprocess.run(["git", "-C", str(source), "status", "--porcelain",
+                                  "--untracked-files=no"], check=True, capture_output=True,
+                                 text=True, timeout=10).stdout.strip()
+        tree = "modified" if changes else "clean"
+    except (OSError, subprocess.SubprocessError):
+        pass  # no git, or not a checkout: an installed reshil has no commit to name
+    return {"utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "commit": commit, "tree": tree,
+            "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(),
+                        "system": platform.platform()}}
+
+
+def _cpu_model() -> str:
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 gym_registration.register()

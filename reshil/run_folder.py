@@ -2,8 +2,10 @@
 
 The run folder::
 
-    RUN_DIR/config.json        the resolved config, with the recipe's name and the library
-                               versions (``reshil.library_versions()``)
+    RUN_DIR/config.json        the resolved config, with the recipe's name, the library
+                               versions (``reshil.library_versions()``) and where and when
+                               it ran: its start's and each resume's commit, UTC time and
+                               machine (``reshil.provenance()``)
     RUN_DIR/metrics.csv        one row per evaluation point (METRIC_COLUMNS)
     RUN_DIR/timing.json        where the wall time went: collecting (stepping the env,
                                shaping, storing), updating, evaluating, checkpointing
@@ -153,16 +155,20 @@ class RunFolder:
     def write_config(self, recipe: str, config: TrainConfig, extra: dict) -> None:
         self.path.mkdir(parents=True, exist_ok=True)
         payload = {"recipe": recipe, "config": config.to_dict(), **extra,
-                   "libraries": reshil.library_versions()}
+                   "libraries": reshil.library_versions(),
+                   "provenance": {"started": reshil.provenance(), "resumed": []}}
         files.atomic_write_json(self.path / "config.json", payload)
 
-    def update_config(self, config: TrainConfig) -> None:
+    def record_resume(self, config: TrainConfig) -> None:
         """config.json with ``config`` in place of the saved one (a resumed run's new
-        budget); the rest as it was written."""
+        budget) and this resume's provenance (``reshil.provenance()``) added to
+        ``provenance.resumed``; the rest as it was written. A folder from before
+        provenance was recorded gets only the resume's."""
         saved = self.read_config()
-        if TrainConfig.from_dict(saved["config"]) != config:
-            files.atomic_write_json(self.path / "config.json",
-                                    {**saved, "config": config.to_dict()})
+        record = saved.get("provenance", {"started": None, "resumed": []})
+        record = {**record, "resumed": [*record.get("resumed", []), reshil.provenance()]}
+        files.atomic_write_json(self.path / "config.json",
+                                {**saved, "config": config.to_dict(), "provenance": record})
 
     def read_config(self) -> dict:
         file = self.path / "config.json"

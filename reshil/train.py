@@ -258,7 +258,7 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
         if budget < counters.transitions:
             raise ValueError(f"{folder.path} has collected {counters.transitions} transitions "
                              f"already, beyond a budget of {budget}")
-        folder.update_config(config)  # the budget may have been extended
+        folder.record_resume(config)  # the budget may have been extended
         _keep_base(setup, folder)  # a folder from before runs kept their base keeps it now
     else:  # a new run, or one stopped before its first checkpoint: from the start
         _keep_base(setup, folder)

@@ -8,6 +8,7 @@ import json
 import pathlib
 import sys
 
+import reshil
 from reshil.config import TrainConfig
 from reshil.run_folder import RunFolder
 
@@ -20,16 +21,66 @@ sys.modules["paper_tables"] = paper_tables  # dataclasses look their module up
 _spec.loader.exec_module(paper_tables)
 
 
-def _fixture_run(out, task, method, seed, successes, cycles=None, budget_minutes=20.0):
-    """A finished run folder: config.json and one metrics row every 2 minutes."""
+def _fixture_run(out, task, method, seed, successes, cycles=None, budget_minutes=20.0,
+                 ratio=None):
+    """A finished run folder: config.json and one metrics row every 2 minutes (``ratio``:
+    the intervention ratio over the run, on every row)."""
     folder = RunFolder(paper_tables.Run(task, method, seed).folder(out))
     folder.write_config(method, TrainConfig(task=task, seed=seed,
                                             budget_minutes=budget_minutes), {})
     cycles = cycles or [None] * len(successes)
     folder.write_metrics([{"transitions": 840 * i, "simulated_minutes": 2.0 * i,
                            "success_rate": s, "mean_cycle_time_s": c,
+                           "intervention_ratio": ratio,
                            "intervention_ratio_window": 0.5 / (i + 1)}
                           for i, (s, c) in enumerate(zip(successes, cycles))])
+
+
+def test_the_claims_table_checks_each_seed_against_the_same_seed(tmp_path):
+    vent, cable = "vent_insertion", "cable_2cam"
+    for task in (vent, cable):
+        # seed 0 of every method: Res-HIL 50% at 10 minutes, below HIL-SERL's 60%; final
+        # 90%, above ACT-100's 80%; its ratio 0.2 against HIL-SERL's 0.4; its cycle time
+        # 7.0 s at 0 minutes (the base) and 2.0 s at the end
+        _fixture_run(tmp_path, task, "res_hil", 0, [0.4] + [0.5] * 5 + [0.9] * 5,
+                     cycles=[7.0] + [None] * 9 + [2.0], ratio=0.2)
+        _fixture_run(tmp_path, task, "hil_serl", 0, [0.0] + [0.6] * 9 + [0.0], ratio=0.4)
+        _fixture_run(tmp_path, task, "resfit", 0, [0.0] * 11, ratio=0.3)
+        _fixture_run(tmp_path, task, "naive_res_hil", 0, [0.1] * 11, ratio=0.3)
+        _fixture_run(tmp_path, task, "act_100", 0, [0.8] * 11)
+    # seed 1: Res-HIL only, its base with no success (no cycle time to compare with)
+    _fixture_run(tmp_path, vent, "res_hil", 1, [0.0] * 11, ratio=0.5)
+    methods = ["act_100", "hil_serl", "resfit", "naive_res_hil", "res_hil"]
+    data = paper_tables.load(tmp_path, [vent, cable], methods, [0, 1])
+    text = paper_tables.claims_table(data, [vent, cable], [0, 1])
+    cells = [[cell.strip() for cell in line.strip("|").split("|")]
+             for line in text.splitlines() if line.startswith("| ") and "Claim" not in line]
+    lines = {claim: verdicts for claim, *verdicts in cells}
+    assert lines["Res-HIL at or above every other online method after 10 minutes"] == \
+        ["0 of 1 (s0 no, s1 not run)", "0 of 1 (s0 no, s1 not run)"]
+    assert lines["Res-HIL's final success at or above ACT (100 demos)"][0] == \
+        "1 of 1 (s0 yes, s1 not run)"
+    assert lines["HIL-SERL fails the cable tasks (final success 0%)"] == \
+        ["n/a", "1 of 1 (s0 yes, s1 not run)"]
+    assert lines["Res-HIL's intervention ratio over the run below HIL-SERL's"][1] == \
+        "1 of 1 (s0 yes, s1 not run)"
+    cycle = [claim for claim in lines if claim.startswith("Res-HIL's final cycle time")]
+    assert lines[cycle[0]] == ["1 of 1 (s0 yes, s1 ?)", "1 of 1 (s0 yes, s1 not run)"]
+
+
+def test_the_tables_say_which_commits_dates_and_machines_ran(tmp_path):
+    _fixture_run(tmp_path, "peg_in_hole_easy", "res_hil", 0, [1.0] * 11)
+    _fixture_run(tmp_path, "peg_in_hole_easy", "res_hil", 1, [1.0] * 11)
+    old = RunFolder(paper_tables.Run("peg_in_hole_easy", "res_hil", 1).folder(tmp_path))
+    saved = old.read_config()
+    del saved["provenance"]  # a run from before config.json recorded it
+    (old.path / "config.json").write_text(json.dumps(saved))
+    said = paper_tables.provenance(tmp_path, ["peg_in_hole_easy"], ["res_hil"], [0, 1])
+    now = reshil.provenance()
+    commit = (now["commit"] or "no git checkout")[:7]
+    assert said.startswith(f"commits {commit}")
+    assert now["utc"][:10] in said and f"{now['machine']['cores']} cores" in said
+    assert "1 run(s) from before config.json recorded this" in said
 
 
 def test_tables_give_the_right_numbers_from_fixture_csvs(tmp_path):
@@ -42,16 +93,16 @@ def test_tables_give_the_right_numbers_from_fixture_csvs(tmp_path):
     _fixture_run(tmp_path, easy, "act", 0, [0.36] * 11, cycles=[6.0] * 11)
     data = paper_tables.load(tmp_path, [easy], ["act", "res_hil", "hil_serl"], [0, 1])
     text = paper_tables.tables(data, [easy], ["act", "res_hil", "hil_serl"])
-    assert "| Res-HIL | 95 (90-100) [paper 100] |" in text  # after 10 minutes
-    assert "| Res-HIL | 98 (96-100) [paper 100] |" in text  # final
-    assert "| ACT (20 demos) | 36 [paper 36] |" in text
-    assert "| Res-HIL | 2.00 [paper 2.67] |" in text
-    assert "| ACT (20 demos) | 6.00 [paper 6.37] |" in text
+    assert "| Res-HIL | 95 (s0 90, s1 100) [paper 100] |" in text  # after 10 minutes
+    assert "| Res-HIL | 98 (s0 100, s1 96) [paper 100] |" in text  # final
+    assert "| ACT (20 demos) | 36 (s0 36) [paper 36] |" in text
+    assert "| Res-HIL | 2.00 (s0 1.50, s1 2.50) [paper 2.67] |" in text
+    assert "| ACT (20 demos) | 6.00 (s0 6.00) [paper 6.37] |" in text
     assert "| HIL-SERL | not run |" in text
     # convergence: the seed mean first reaches 95% at 8 minutes (0.9 and 1.0)
     assert paper_tables.convergence_minutes(data[(easy, "res_hil")]) == 8.0
     ablation = paper_tables.ablation_table(data, easy, ["res_hil", "res_hil_no_bc"])
-    assert "| Res-HIL | 98 (96-100) | 8m | 100, 8m |" in ablation
+    assert "| Res-HIL | 98 (s0 100, s1 96) | 8m | 100, 8m |" in ablation
     assert "| w/o BC loss | not run | not run | 20, >30m (not converged) |" in ablation
     assert paper_tables.at_minutes(data[(easy, "act")][0], 10.0)["success_rate"] == 0.36
     paths = paper_tables.figures(data, [easy], ["act", "res_hil"], tmp_path / "figures")
@@ -70,8 +121,8 @@ def test_the_cycle_time_table_averages_over_the_tasks_a_method_has(tmp_path):
     cycle_table = text.split("**Cycle time")[1]
     assert f"| Method | {easy} | {vent} | average over these tasks |" in cycle_table
     # (2.0 + 5.0) / 2; the paper's five-task average only when all five tasks are shown
-    assert "| Res-HIL | 2.00 [paper 2.67] | 5.00 [paper 5.98] | 3.50 |" in cycle_table
-    assert "| HIL-SERL | 1.00 [paper 2.21] | not run | - |" in cycle_table
+    assert "| Res-HIL | 2.00 (s0 1.50, s1 2.50) [paper 2.67] | 5.00 (s0 5.00) [paper 5.98] | 3.50 |" in cycle_table
+    assert "| HIL-SERL | 1.00 (s0 1.00) [paper 2.21] | not run | - |" in cycle_table
     single = paper_tables.tables(data, [easy], ["res_hil"])
     assert "average" not in single
 
@@ -87,8 +138,8 @@ def test_the_vent_s_lenient_table_reads_its_column(tmp_path):
     data = paper_tables.load(tmp_path, [vent], ["hil_serl", "res_hil"], [0])
     text = paper_tables.tables(data, [vent], ["hil_serl", "res_hil"])
     lenient = text.split("**Final success counting a lid pushed through")[1]
-    assert "| HIL-SERL | 90 [paper 100] |" in lenient
-    assert "| Res-HIL | - |" in lenient
+    assert "| HIL-SERL | 90 (s0 90) [paper 100] |" in lenient
+    assert "| Res-HIL | - (s0 -) |" in lenient
     assert "pushed through" not in paper_tables.tables(data, ["peg_in_hole_easy"], ["res_hil"])
 
 

@@ -40,6 +40,10 @@ def test_a_tiny_run_writes_the_run_folder(tiny, tmp_path, capsys):
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["recipe"] == "res_hil" and saved["config"]["budget_transitions_override"] == 60
     assert saved["libraries"] == reshil.library_versions()
+    started = saved["provenance"]["started"]  # where and when it ran, for the tables
+    assert started["commit"] == reshil.provenance()["commit"]
+    assert started["machine"] == reshil.provenance()["machine"]
+    assert started["utc"].endswith("+00:00") and saved["provenance"]["resumed"] == []
     rows = _metrics(run_dir)
     assert list(rows[0]) == run_folder.METRIC_COLUMNS
     assert [int(r["transitions"]) for r in rows] == [0, 30, 60]
@@ -428,8 +432,10 @@ def test_resume_extends_the_budget_as_if_it_had_been_the_budget(tiny, tmp_path, 
 
     assert [int(row["transitions"]) for row in rows(short)] == [0, 30, 60, 90]
     assert rows(short) == rows(straight)
-    saved = json.loads((short / "config.json").read_text())["config"]
-    assert saved["budget_transitions_override"] == 90  # config.json says what ran
+    saved = json.loads((short / "config.json").read_text())
+    assert saved["config"]["budget_transitions_override"] == 90  # config.json says what ran
+    assert len(saved["provenance"]["resumed"]) == 1  # and when each part ran
+    assert saved["provenance"]["started"]["utc"] <= saved["provenance"]["resumed"][0]["utc"]
     state = [run_folder.RunFolder(run).load_checkpoint()[1] for run in (short, straight)]
     for name in ("online", "demo"):
         a, b = (files.load_memmap(folder / "buffers" / name / "rows", what=name)
