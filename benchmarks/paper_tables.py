@@ -455,9 +455,9 @@ def ablation_table(data: dict[tuple[str, str], Runs], task: str, variants: list[
 
 def figures(data: dict[tuple[str, str], Runs], tasks: list[str],
             methods: list[str], folder: pathlib.Path) -> list[pathlib.Path]:
-    """Success rate and intervention ratio against simulated minutes, per task: each
-    method's mean over seeds, shaded from its lowest to its highest seed; the frozen
-    ACT bases as lines."""
+    """Success rate and intervention ratio against simulated minutes (and, on the top
+    axis, the transitions collected by then), per task: each method's mean over seeds,
+    shaded from its lowest to its highest seed; the frozen ACT bases as lines."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -485,7 +485,8 @@ def figures(data: dict[tuple[str, str], Runs], tasks: list[str],
                     continue
                 minutes, mean, low, high = zip(*curve)
                 (line,) = axes.plot(minutes, mean, marker="o", markersize=3,
-                                    label=f"{LABELS.get(method, method)} ({len(runs)} seeds)")
+                                    label=f"{LABELS.get(method, method)} ({len(runs)} "
+                                          f"seed{'' if len(runs) == 1 else 's'})")
                 if len(runs) > 1:
                     axes.fill_between(minutes, low, high, color=line.get_color(), alpha=0.15,
                                       linewidth=0)
@@ -494,6 +495,10 @@ def figures(data: dict[tuple[str, str], Runs], tasks: list[str],
                 pyplot.close(figure)
                 continue
             axes.set_xlabel("training time (simulated minutes at 7 Hz)")
+            # the same axis in collected transitions (7 Hz: TRANSITIONS_PER_MINUTE a minute)
+            top = axes.secondary_xaxis("top", functions=(
+                lambda m: m * TRANSITIONS_PER_MINUTE, lambda t: t / TRANSITIONS_PER_MINUTE))
+            top.set_xlabel("transitions collected", fontsize=8)
             axes.set_ylabel(f"{label} (mean; shaded: seeds' range)")
             axes.set_ylim(-0.02, 1.02)
             axes.set_title(task)
