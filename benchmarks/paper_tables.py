@@ -14,9 +14,11 @@ pool of ``--workers`` worker processes on this machine (one ``reshil train`` pro
 one torch thread each), or, with ``--ray ADDRESS`` (``--ray local`` starts one), to Ray
 tasks of one CPU each; the OUT folder must then be on a filesystem every node sees.
 
-Budgets are ``reshil train``'s defaults, the paper's: 20 simulated minutes on
-peg-in-hole easy, 45 on the other tasks; the "after 10 minutes" table reads the evaluation
-at 10 minutes of the same runs. Key=value overrides after ``--`` go to every run, e.g.
+Budgets are the paper's: for the methods ``reshil train``'s defaults, 20 simulated minutes
+on peg-in-hole easy and 45 on the other tasks; for the ablation 30 (``ABLATION_MINUTES``).
+The grids share run folders: the ablation resumes a finished 20-minute run to 30, and the
+methods tables read it at 20. The "after 10 minutes" table reads the evaluation at 10
+minutes of the same runs. Key=value overrides after ``--`` go to every run, e.g.
 ``-- obs=pixels`` for the paper's camera observations; the tables say which mode their
 runs observed.
 """
@@ -49,6 +51,10 @@ GRIDS = {
     "ablation": ["res_hil", "res_hil_no_zero_init", "res_hil_no_shaping", "res_hil_no_bc"],
 }
 FROZEN = ("act", "act_100")  # evaluated, not trained: dashed levels in the figures
+# The paper's ablation ran 30 minutes ("not converged within 30 minutes"); the methods
+# tables read each task's own budget (reshil.config.paper_budget_minutes).
+ABLATION_MINUTES = 30.0
+BUDGET_KEYS = ("budget_minutes", "budget_transitions_override")
 CONVERGED = 0.95  # "time to convergence": the first evaluation at or above this success
 
 # The paper's numbers (its Tables I-III and the ablation table), percent and seconds.
@@ -97,39 +103,65 @@ class Run:
         return out / "logs" / f"{self.task}-{self.method}-seed-{self.seed}.log"
 
 
-def status(run_dir: pathlib.Path) -> str:
-    """``done`` (metrics reach the budget), ``partial`` (a checkpoint to resume from) or
-    ``missing``."""
+def grid_budget(grid: str, task: str, overrides: list[str]) -> int:
+    """The transitions a grid's runs on ``task`` must reach: the paper's budget for the
+    task (``--grid methods``) or ``ABLATION_MINUTES`` (``--grid ablation``), unless the
+    overrides set a budget."""
+    defaults = [f"budget_minutes={ABLATION_MINUTES:g}"] if grid == "ablation" else []
+    chosen = [item for item in overrides if item.split("=", 1)[0] in BUDGET_KEYS]
+    return TrainConfig.from_overrides([f"task={task}", *defaults, *chosen]).budget_transitions()
+
+
+def status(run_dir: pathlib.Path, budget: int | None = None) -> str:
+    """``done`` (metrics reach ``budget`` transitions; None: the run's own budget),
+    ``partial`` (a checkpoint to resume from: a stopped run, or a finished one that a longer
+    budget extends) or ``missing``."""
     folder = RunFolder(run_dir)
     try:
         saved = folder.read_config()
     except FileNotFoundError:
         return "missing"
     rows = folder.read_metrics()
-    budget = TrainConfig.from_dict(saved["config"]).budget_transitions()
+    if budget is None:
+        budget = TrainConfig.from_dict(saved["config"]).budget_transitions()
     if rows and rows[-1]["transitions"] >= budget:
         return "done"
     return "partial" if folder.latest_checkpoint() is not None else "missing"
 
 
-def command(run: Run, out: pathlib.Path, overrides: list[str]) -> list[str]:
-    """The ``reshil train`` command line that makes (or continues) ``run``."""
+def command(run: Run, out: pathlib.Path, overrides: list[str],
+            budget: int | None = None) -> list[str]:
+    """The ``reshil train`` command line that makes (or continues) ``run`` up to ``budget``
+    transitions (None: the budget the overrides give); a run that stopped short of it
+    resumes, with its budget extended where it was shorter (the same run as one started with
+    the longer budget: ``tests/test_train.py``)."""
     run_dir = run.folder(out)
     train = [sys.executable, "-m", "reshil.cli", "train"]
-    if status(run_dir) == "partial":
-        return [*train, "--resume", str(run_dir), "--quiet"]
+    if status(run_dir, budget) == "partial":
+        saved = TrainConfig.from_dict(RunFolder(run_dir).read_config()["config"])
+        extend = []
+        if budget is not None and budget > saved.budget_transitions():
+            extend = [f"budget_transitions_override={budget}"
+                      if saved.budget_transitions_override > 0 or
+                      budget % TRANSITIONS_PER_MINUTE else
+                      f"budget_minutes={budget // TRANSITIONS_PER_MINUTE}"]
+        return [*train, "--resume", str(run_dir), *extend, "--quiet"]
     return [*train, run.method, f"task={run.task}", f"seed={run.seed}", "threads=1",
             *overrides, "--out", str(run_dir), "--overwrite", "--quiet"]
 
 
 def run_grid(runs: list[Run], out: pathlib.Path, overrides: list[str], *, workers: int,
-             ray_address: str | None = None, progress: bool = True) -> dict[Run, dict]:
-    """Runs what is missing of ``runs`` (skips finished ones, resumes partial ones)."""
-    todo = [run for run in runs if status(run.folder(out)) != "done"]
+             ray_address: str | None = None, progress: bool = True,
+             budgets: dict[str, int] | None = None) -> dict[Run, dict]:
+    """Runs what is missing of ``runs`` (skips finished ones, resumes partial ones), each
+    up to its task's budget in ``budgets`` (transitions; None: the overrides' budget)."""
+    budgets = budgets or {}
+    todo = [run for run in runs if status(run.folder(out), budgets.get(run.task)) != "done"]
     skipped = len(runs) - len(todo)
     if skipped:
         print(f"{skipped} of {len(runs)} runs already finished: skipped")
-    jobs = {run: (command(run, out, overrides), str(run.log(out))) for run in todo}
+    jobs = {run: (command(run, out, overrides, budgets.get(run.task)), str(run.log(out)))
+            for run in todo}
     results: dict[Run, dict] = {}
     from tqdm import tqdm
 
@@ -165,42 +197,49 @@ def run_grid(runs: list[Run], out: pathlib.Path, overrides: list[str], *, worker
 Runs = dict[int, list[dict]]  # one method on one task: each finished seed's metric rows
 
 
-def load(out: pathlib.Path, tasks: list[str], methods: list[str],
-         seeds: list[int]) -> dict[tuple[str, str], Runs]:
-    """The metric rows of every finished run, by (task, method), then by seed."""
-    found: dict[tuple[str, str], Runs] = {}
+def finished(out: pathlib.Path, tasks: list[str], methods: list[str], seeds: list[int],
+             budgets: dict[str, int] | None = None):
+    """(task, method, seed, run folder) of each run that reached its task's budget in
+    ``budgets`` (transitions), or its own budget where ``budgets`` has none."""
+    budgets = budgets or {}
     for task in tasks:
         for method in methods:
             for seed in seeds:
                 run_dir = Run(task, method, seed).folder(out)
-                if status(run_dir) == "done":
-                    found.setdefault((task, method), {})[seed] = \
-                        RunFolder(run_dir).read_metrics()
+                if status(run_dir, budgets.get(task)) == "done":
+                    yield task, method, seed, RunFolder(run_dir)
+
+
+def load(out: pathlib.Path, tasks: list[str], methods: list[str], seeds: list[int],
+         budgets: dict[str, int] | None = None) -> dict[tuple[str, str], Runs]:
+    """The metric rows of every finished run (``finished``), by (task, method), then by
+    seed; a run trained longer than its task's budget in ``budgets`` (for another grid) is
+    read up to that budget."""
+    budgets = budgets or {}
+    found: dict[tuple[str, str], Runs] = {}
+    for task, method, seed, folder in finished(out, tasks, methods, seeds, budgets):
+        rows, budget = folder.read_metrics(), budgets.get(task)
+        found.setdefault((task, method), {})[seed] = \
+            rows if budget is None else [row for row in rows if row["transitions"] <= budget]
     return found
 
 
-def provenance(out: pathlib.Path, tasks: list[str], methods: list[str],
-               seeds: list[int]) -> str:
+def provenance(out: pathlib.Path, tasks: list[str], methods: list[str], seeds: list[int],
+               budgets: dict[str, int] | None = None) -> str:
     """Which commits, dates and machines the finished runs ran at, from their config.json
     (start and resumes); runs from before reshil recorded it are counted apart."""
     commits, dates, machines, unrecorded = set(), set(), set(), 0
-    for task in tasks:
-        for method in methods:
-            for seed in seeds:
-                run_dir = Run(task, method, seed).folder(out)
-                if status(run_dir) != "done":
-                    continue
-                record = RunFolder(run_dir).read_config().get("provenance")
-                parts = [] if record is None else [record["started"], *record["resumed"]]
-                parts = [part for part in parts if part is not None]
-                if not parts:
-                    unrecorded += 1
-                for part in parts:
-                    commit = (part["commit"] or "no git checkout")[:7]
-                    commits.add(commit + (" (modified)" if part["tree"] == "modified" else ""))
-                    dates.add(part["utc"][:10])
-                    machine = part["machine"]
-                    machines.add(f"{machine['cpu']}, {machine['cores']} cores")
+    for *_, folder in finished(out, tasks, methods, seeds, budgets):
+        record = folder.read_config().get("provenance")
+        parts = [] if record is None else [record["started"], *record["resumed"]]
+        parts = [part for part in parts if part is not None]
+        if not parts:
+            unrecorded += 1
+        for part in parts:
+            commit = (part["commit"] or "no git checkout")[:7]
+            commits.add(commit + (" (modified)" if part["tree"] == "modified" else ""))
+            dates.add(part["utc"][:10])
+            machines.add(f"{part['machine']['cpu']}, {part['machine']['cores']} cores")
     if not commits and not unrecorded:
         return "none finished"
     said = []
@@ -214,19 +253,15 @@ def provenance(out: pathlib.Path, tasks: list[str], methods: list[str],
 
 
 def observation_modes(out: pathlib.Path, tasks: list[str], methods: list[str],
-                      seeds: list[int]) -> str:
+                      seeds: list[int], budgets: dict[str, int] | None = None) -> str:
     """What the finished runs observed, from their config.json: "state", or "pixels
     (84 px, encoder ...)"; several modes joined if the grid mixes them."""
     modes = set()
-    for task in tasks:
-        for method in methods:
-            for seed in seeds:
-                run_dir = Run(task, method, seed).folder(out)
-                if status(run_dir) == "done":
-                    config = TrainConfig.from_dict(RunFolder(run_dir).read_config()["config"])
-                    modes.add("state" if config.obs == "state" else
-                              f"pixels ({config.image_size} px, encoder "
-                              f"{config.encoder.weights or 'default'})")
+    for *_, folder in finished(out, tasks, methods, seeds, budgets):
+        config = TrainConfig.from_dict(folder.read_config()["config"])
+        modes.add("state" if config.obs == "state" else
+                  f"pixels ({config.image_size} px, encoder "
+                  f"{config.encoder.weights or 'default'})")
     return ", ".join(sorted(modes)) or "none finished"
 
 
@@ -538,26 +573,32 @@ def main(argv: list[str] | None = None) -> int:
     tasks = args.tasks or (["peg_in_hole_easy", "peg_in_hole_hard"] if args.grid == "methods"
                            else ["peg_in_hole_easy"])
     out = pathlib.Path(args.out)
+    budgets = {task: grid_budget(args.grid, task, overrides) for task in tasks}
     if not args.tables_only:
         runs = [Run(task, method, seed) for task in tasks for method in methods
                 for seed in args.seeds]
         start = time.perf_counter()
-        results = run_grid(runs, out, overrides, workers=args.workers, ray_address=args.ray,
-                           progress=not args.quiet)
+        chosen = any(item.split("=", 1)[0] in BUDGET_KEYS for item in overrides)
+        defaults = [] if chosen or args.grid != "ablation" else \
+            [f"budget_minutes={ABLATION_MINUTES:g}"]
+        results = run_grid(runs, out, [*defaults, *overrides], workers=args.workers,
+                           ray_address=args.ray, progress=not args.quiet, budgets=budgets)
         wall = time.perf_counter() - start
         print(f"grid: {len(results)} runs in {wall / 60:.1f} min wall "
               f"({args.workers if args.ray is None else 'ray'} workers)")
         if any(result["returncode"] != 0 for result in results.values()):
             return 1
-    data = load(out, tasks, methods, args.seeds)
+    data = load(out, tasks, methods, args.seeds, budgets)
     if args.grid == "ablation" and not args.methods:
         text = "\n\n".join(ablation_table(data, task, methods) for task in tasks)
     else:
         text = tables(data, tasks, methods)
         if set(ONLINE) | {"act_100"} <= set(methods):
             text += "\n\n" + claims_table(data, tasks, args.seeds)
-    text = (f"Observations: {observation_modes(out, tasks, methods, args.seeds)}.\n\n"
-            f"Runs: {provenance(out, tasks, methods, args.seeds)}.\n\n" + text)
+    minutes = ", ".join(f"{task} {budgets[task] / TRANSITIONS_PER_MINUTE:g}" for task in tasks)
+    text = (f"Observations: {observation_modes(out, tasks, methods, args.seeds, budgets)}. "
+            f"Budgets (simulated minutes): {minutes}.\n\n"
+            f"Runs: {provenance(out, tasks, methods, args.seeds, budgets)}.\n\n" + text)
     (out / f"tables-{args.grid}.md").parent.mkdir(parents=True, exist_ok=True)
     files.atomic_write_text(out / f"tables-{args.grid}.md", text + "\n")
     paths = figures(data, tasks, methods, out / "figures" / args.grid)

@@ -178,6 +178,38 @@ def test_resuming_a_grid_runs_only_what_is_missing(tmp_path, monkeypatch):
     assert "seed=2" in fresh and "evaluation.episodes=2" in fresh
 
 
+def test_the_ablation_extends_the_methods_grid_s_runs_to_its_30_minutes(tmp_path,
+                                                                        monkeypatch):
+    easy = "peg_in_hole_easy"
+    assert paper_tables.grid_budget("methods", easy, []) == 20 * 420  # the paper's budget
+    assert paper_tables.grid_budget("ablation", easy, []) == 30 * 420
+    assert paper_tables.grid_budget("ablation", easy, ["budget_minutes=5"]) == 5 * 420
+    assert paper_tables.grid_budget("methods", "vent_insertion", []) == 45 * 420
+    # Res-HIL seed 0 finished the methods grid's 20 minutes; seed 1 ran 30 (for the ablation)
+    _fixture_run(tmp_path, easy, "res_hil", 0, [0.5] * 11)
+    (paper_tables.Run(easy, "res_hil", 0).folder(tmp_path) / "checkpoints").mkdir()
+    (paper_tables.Run(easy, "res_hil", 0).folder(tmp_path) / "checkpoints" /
+     "LATEST").write_text("transitions-00008400")
+    _fixture_run(tmp_path, easy, "res_hil", 1, [0.5] * 15 + [1.0], budget_minutes=30.0)
+    runs = [paper_tables.Run(easy, "res_hil", seed) for seed in (0, 1)]
+    ablation = {easy: 30 * 420}
+    assert [paper_tables.status(r.folder(tmp_path), ablation[easy]) for r in runs] == \
+        ["partial", "done"]
+    calls = []
+    monkeypatch.setattr(paper_tables, "execute",
+                        lambda argv, log: calls.append(argv) or {"returncode": 0, "wall_s": 0})
+    paper_tables.run_grid(runs, tmp_path, [], workers=1, progress=False, budgets=ablation)
+    assert len(calls) == 1 and calls[0][-4:] == [
+        "--resume", str(runs[0].folder(tmp_path)), "budget_minutes=30", "--quiet"]
+    # the methods tables read both at 20 minutes; the ablation reads seed 1 to its 30
+    methods = paper_tables.load(tmp_path, [easy], ["res_hil"], [0, 1], {easy: 20 * 420})
+    assert [rows[-1]["transitions"] for rows in methods[(easy, "res_hil")].values()] == \
+        [8400, 8400]
+    longer = paper_tables.load(tmp_path, [easy], ["res_hil"], [0, 1], ablation)
+    assert list(longer[(easy, "res_hil")]) == [1]
+    assert longer[(easy, "res_hil")][1][-1]["success_rate"] == 1.0
+
+
 def _two_act_runs(tiny_overrides, tmp_path, **kwargs):  # noqa: F811
     runs = [paper_tables.Run("peg_in_hole_easy", "act", seed) for seed in (0, 1)]
     results = paper_tables.run_grid(runs, tmp_path, tiny_overrides, progress=False, **kwargs)
