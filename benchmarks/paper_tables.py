@@ -150,11 +150,25 @@ def command(run: Run, out: pathlib.Path, overrides: list[str],
             *overrides, "--out", str(run_dir), "--overwrite", "--quiet"]
 
 
+KEPT_FILES = ("metrics.csv", "config.json", "timing.json")  # what --keep copies of a run
+
+
+def keep(run: Run, out: pathlib.Path, results: pathlib.Path) -> list[pathlib.Path]:
+    """Copies a finished run's ``KEPT_FILES`` to the same place under ``results``: what the
+    tables and figures rebuild from, small enough to commit (the run folder's checkpoints
+    and buffers stay behind)."""
+    return [files.atomic_copy(run.folder(out) / name, run.folder(results) / name)
+            for name in KEPT_FILES if (run.folder(out) / name).is_file()]
+
+
 def run_grid(runs: list[Run], out: pathlib.Path, overrides: list[str], *, workers: int,
              ray_address: str | None = None, progress: bool = True,
-             budgets: dict[str, int] | None = None) -> dict[Run, dict]:
+             budgets: dict[str, int] | None = None,
+             results_folder: pathlib.Path | None = None) -> dict[Run, dict]:
     """Runs what is missing of ``runs`` (skips finished ones, resumes partial ones), each
-    up to its task's budget in ``budgets`` (transitions; None: the overrides' budget)."""
+    up to its task's budget in ``budgets`` (transitions; None: the overrides' budget);
+    with ``results_folder``, each run that finishes is kept there as it finishes
+    (``keep``)."""
     budgets = budgets or {}
     todo = [run for run in runs if status(run.folder(out), budgets.get(run.task)) != "done"]
     skipped = len(runs) - len(todo)
@@ -166,6 +180,14 @@ def run_grid(runs: list[Run], out: pathlib.Path, overrides: list[str], *, worker
     from tqdm import tqdm
 
     bar = tqdm(total=len(todo), desc="grid", unit="run", disable=not progress)
+
+    def finish(run: Run, result: dict) -> None:
+        results[run] = result
+        if results_folder is not None and result["returncode"] == 0 and \
+                status(run.folder(out), budgets.get(run.task)) == "done":
+            keep(run, out, results_folder)
+        bar.update(1)
+
     if ray_address is not None:
         import ray  # optional: pip install "reshil[ray]"
 
@@ -174,17 +196,14 @@ def run_grid(runs: list[Run], out: pathlib.Path, overrides: list[str], *, worker
         remote = ray.remote(num_cpus=1)(execute)
         pending = {remote.remote(*job): run for run, job in jobs.items()}
         while pending:
-            finished, _ = ray.wait(list(pending), num_returns=1)
-            run = pending.pop(finished[0])
-            results[run] = ray.get(finished[0])
-            bar.update(1)
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            finish(pending.pop(ready[0]), ray.get(ready[0]))
     else:
         # Each run is its own `reshil train` process; threads only wait on them.
         with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
             futures = {pool.submit(execute, *job): run for run, job in jobs.items()}
             for future in concurrent.futures.as_completed(futures):
-                results[futures[future]] = future.result()
-                bar.update(1)
+                finish(futures[future], future.result())
     bar.close()
     failed = [run for run, result in results.items() if result["returncode"] != 0]
     for run in failed:
@@ -547,6 +566,27 @@ def figures(data: dict[tuple[str, str], Runs], tasks: list[str],
 
 # ---------------------------------------------------------------------------- main
 
+def write_tables(out: pathlib.Path, grid: str, tasks: list[str], methods: list[str],
+                 seeds: list[int], budgets: dict[str, int], *, ablation: bool
+                 ) -> tuple[str, list[pathlib.Path]]:
+    """The grid's tables (OUT/tables-GRID.md) and figures (OUT/figures/GRID/) from the runs
+    finished in ``out``; returns the tables' text and the figures' paths."""
+    data = load(out, tasks, methods, seeds, budgets)
+    if ablation:
+        text = "\n\n".join(ablation_table(data, task, methods) for task in tasks)
+    else:
+        text = tables(data, tasks, methods)
+        if set(ONLINE) | {"act_100"} <= set(methods):
+            text += "\n\n" + claims_table(data, tasks, seeds)
+    minutes = ", ".join(f"{task} {budgets[task] / TRANSITIONS_PER_MINUTE:g}" for task in tasks)
+    text = (f"Observations: {observation_modes(out, tasks, methods, seeds, budgets)}. "
+            f"Budgets (simulated minutes): {minutes}.\n\n"
+            f"Runs: {provenance(out, tasks, methods, seeds, budgets)}.\n\n" + text)
+    out.mkdir(parents=True, exist_ok=True)
+    files.atomic_write_text(out / f"tables-{grid}.md", text + "\n")
+    return text, figures(data, tasks, methods, out / "figures" / grid)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     overrides = argv[argv.index("--") + 1:] if "--" in argv else []
@@ -564,6 +604,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="runs at a time on this machine (default: the cores, %(default)s)")
     parser.add_argument("--ray", metavar="ADDRESS",
                         help="run each run as a Ray task: a cluster address, or 'local'")
+    parser.add_argument("--keep", metavar="RESULTS",
+                        help="copy each run's metrics.csv, config.json and timing.json to "
+                             "RESULTS/TASK/METHOD/seed-S as it finishes, and build the tables "
+                             "and figures there too: a folder to commit, which --tables-only "
+                             "--out RESULTS rebuilds from")
     parser.add_argument("--tables-only", action="store_true",
                         help="build the tables and figures from the finished runs; run nothing")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -582,28 +627,20 @@ def main(argv: list[str] | None = None) -> int:
         defaults = [] if chosen or args.grid != "ablation" else \
             [f"budget_minutes={ABLATION_MINUTES:g}"]
         results = run_grid(runs, out, [*defaults, *overrides], workers=args.workers,
-                           ray_address=args.ray, progress=not args.quiet, budgets=budgets)
+                           ray_address=args.ray, progress=not args.quiet, budgets=budgets,
+                           results_folder=None if args.keep is None else pathlib.Path(args.keep))
         wall = time.perf_counter() - start
         print(f"grid: {len(results)} runs in {wall / 60:.1f} min wall "
               f"({args.workers if args.ray is None else 'ray'} workers)")
         if any(result["returncode"] != 0 for result in results.values()):
             return 1
-    data = load(out, tasks, methods, args.seeds, budgets)
-    if args.grid == "ablation" and not args.methods:
-        text = "\n\n".join(ablation_table(data, task, methods) for task in tasks)
-    else:
-        text = tables(data, tasks, methods)
-        if set(ONLINE) | {"act_100"} <= set(methods):
-            text += "\n\n" + claims_table(data, tasks, args.seeds)
-    minutes = ", ".join(f"{task} {budgets[task] / TRANSITIONS_PER_MINUTE:g}" for task in tasks)
-    text = (f"Observations: {observation_modes(out, tasks, methods, args.seeds, budgets)}. "
-            f"Budgets (simulated minutes): {minutes}.\n\n"
-            f"Runs: {provenance(out, tasks, methods, args.seeds, budgets)}.\n\n" + text)
-    (out / f"tables-{args.grid}.md").parent.mkdir(parents=True, exist_ok=True)
-    files.atomic_write_text(out / f"tables-{args.grid}.md", text + "\n")
-    paths = figures(data, tasks, methods, out / "figures" / args.grid)
+    folders = [out] if args.keep is None else [out, pathlib.Path(args.keep)]
+    for folder in folders:
+        text, paths = write_tables(folder, args.grid, tasks, methods, args.seeds, budgets,
+                                   ablation=args.grid == "ablation" and not args.methods)
     print(text)
-    print(f"\ntables: {out / f'tables-{args.grid}.md'}")
+    for folder in folders:
+        print(f"\ntables: {folder / f'tables-{args.grid}.md'}")
     for path in paths:
         print(f"figure: {path}")
     return 0

@@ -210,6 +210,33 @@ def test_the_ablation_extends_the_methods_grid_s_runs_to_its_30_minutes(tmp_path
     assert longer[(easy, "res_hil")][1][-1]["success_rate"] == 1.0
 
 
+def test_keep_copies_each_finished_run_s_files_as_it_finishes(tmp_path, monkeypatch):
+    easy, results = "peg_in_hole_easy", tmp_path / "results"
+
+    def execute(argv, log):  # "trains" the run: seed 1 fails, seed 0 finishes
+        seed = int(next(item for item in argv if item.startswith("seed=")).split("=")[1])
+        if seed == 1:
+            return {"returncode": 1, "wall_s": 0}
+        _fixture_run(tmp_path / "runs", easy, "res_hil", seed, [0.5] * 11)
+        paper_tables.files.atomic_write_json(
+            paper_tables.Run(easy, "res_hil", seed).folder(tmp_path / "runs") / "timing.json",
+            {"wall_s": 1.0})
+        return {"returncode": 0, "wall_s": 0}
+
+    monkeypatch.setattr(paper_tables, "execute", execute)
+    runs = [paper_tables.Run(easy, "res_hil", seed) for seed in (0, 1)]
+    paper_tables.run_grid(runs, tmp_path / "runs", [], workers=1, progress=False,
+                          results_folder=results)
+    kept = runs[0].folder(results)
+    assert sorted(path.name for path in kept.iterdir()) == sorted(paper_tables.KEPT_FILES)
+    assert (kept / "metrics.csv").read_bytes() == \
+        (runs[0].folder(tmp_path / "runs") / "metrics.csv").read_bytes()
+    assert not runs[1].folder(results).exists()  # a failed run is not kept
+    # the kept files alone rebuild the tables
+    data = paper_tables.load(results, [easy], ["res_hil"], [0, 1])
+    assert list(data[(easy, "res_hil")]) == [0]
+
+
 def _two_act_runs(tiny_overrides, tmp_path, **kwargs):  # noqa: F811
     runs = [paper_tables.Run("peg_in_hole_easy", "act", seed) for seed in (0, 1)]
     results = paper_tables.run_grid(runs, tmp_path, tiny_overrides, progress=False, **kwargs)
