@@ -77,6 +77,24 @@ def test_the_readme_is_a_front_page():
     assert "test-command" in (ROOT / ".ci" / "run").read_text()
 
 
+def test_the_install_commands_pin_every_recorded_numerical_library():
+    """The README's two commands install with constraints.txt, and it pins one version of
+    each library a run records in config.json (``reshil.NUMERIC_LIBRARIES``)."""
+    import re
+
+    import reshil
+
+    pinned = {}
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            name, version = line.split("==")
+            pinned[re.sub("[-_]", "_", name.strip())] = version.strip()
+    assert set(reshil.NUMERIC_LIBRARIES) <= set(pinned), \
+        set(reshil.NUMERIC_LIBRARIES) - set(pinned)
+    for marker in ("test-command", "main-command"):
+        assert "-c constraints.txt" in _marked(marker), marker
+
+
 def test_the_smoke_command_trains_end_to_end(tmp_path):
     command = _marked("smoke-command")
     assert command.startswith("reshil train ")
