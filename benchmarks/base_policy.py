@@ -6,6 +6,7 @@ mean over seeds, for each registered task.
     python benchmarks/base_policy.py --tasks peg_in_hole_easy --seeds 0 --iterations-per-demo 25
     python benchmarks/base_policy.py --tasks cable_3cam --demos 20 --threads 1   # one row
     python benchmarks/base_policy.py --obs pixels                     # from the cameras
+    python benchmarks/base_policy.py --obs pixels --out results/2026-12-17-act-pixels --tables-only
 
 With ``--obs pixels`` the bases learn from proprioception and the cameras' features
 through the frozen encoder (``--encoder``: the default one, made once, or a weights file),
@@ -77,6 +78,47 @@ def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: i
     return result
 
 
+def table_from_cells(out: pathlib.Path, task_list: list[str], seeds: list[int],
+                     demo_counts: list[int], obs: str, image_size: int) -> str:
+    """The rows' table from the finished cells' ``result.json``: success per seed and its
+    mean, and the mean cycle time of the successes, the paper's success beside them;
+    "not run" where a seed has no cell. Pixel cells are read whatever encoder they name,
+    and the encoders found are listed."""
+    encoders, lines = set(), []
+    header = "| Method | " + " | ".join(task_list) + " |"
+    for n_demos in sorted(set(demo_counts)):
+        label = f"ACT ({n_demos} demos)"
+        cells = []
+        for task in task_list:
+            success, cycle = {}, {}
+            for seed in seeds:
+                name = f"{n_demos}demos-seed{seed}" + (f"-{obs}{image_size}-*" if obs != "state"
+                                                       else "")
+                found = sorted((out / task).glob(f"{name}/result.json"))
+                if len(found) > 1:
+                    raise ValueError(f"{out / task}: cells of several encoders for "
+                                     f"{n_demos} demos, seed {seed}: {found}")
+                if found:
+                    result = files.read_json(found[0], what="a cached ACT evaluation")
+                    success[seed], cycle[seed] = result["success_rate"], \
+                        result["mean_cycle_time_s"]
+                    encoders.add(result["observation"].get("encoder"))
+            if not success:
+                cells.append("not run")
+                continue
+            per_seed = ", ".join(f"s{seed} {100 * rate:.0f}" for seed, rate in success.items())
+            times = [t for t in cycle.values() if t is not None]
+            cells.append(f"{100 * statistics.mean(success.values()):.0f} ({per_seed}; paper "
+                         f"{PAPER[label].get(task, '-')}); "
+                         + (f"{statistics.mean(times):.2f} s" if times else "no success"))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    said = f"observations: {obs}" + (
+        f" ({image_size} px, encoder {', '.join(sorted(map(str, encoders)))})"
+        if obs != "state" and encoders else "")
+    return "\n".join([said, "", "Success % (per seed; the paper's); mean cycle time of the "
+                       "successes", "", header, "|" + "---|" * (len(task_list) + 1), *lines])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -98,7 +140,14 @@ def main() -> None:
     parser.add_argument("--encoder", default="default",
                         help="--obs pixels: default (the project's, made once under "
                              "encoder.cache) or a ResNet weights file")
+    parser.add_argument("--tables-only", action="store_true",
+                        help="the table from the cells' result.json files under --out (with "
+                             "--obs pixels, whatever encoder they name); run nothing")
     args = parser.parse_args()
+    if args.tables_only:
+        print(table_from_cells(pathlib.Path(args.out), args.tasks, args.seeds, args.demos,
+                               args.obs, args.image_size))
+        return
     encoder = None
     if args.obs == "pixels":
         from reshil.encoder import load_encoder

@@ -151,3 +151,28 @@ def test_frozen_act_is_a_base_policy_for_the_residual_transform(checkpoint):
     rollout = env.rollout(5, policy=lambda td: td.set("action", torch.zeros(6)))
     assert torch.equal(rollout["next", "action_executed"],
                        rollout["action_base"].clamp(-1.0, 1.0))
+
+
+def test_the_act_table_rebuilds_from_the_cells_result_files(tmp_path):
+    """``benchmarks/base_policy.py --tables-only``: the table from committed result.json
+    files alone, per seed, with "not run" where a seed has no cell."""
+    import importlib.util
+    import json
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("base_policy_benchmark",
+                                                  root / "benchmarks" / "base_policy.py")
+    benchmark = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(benchmark)
+    for seed, (rate, cycle) in enumerate([(0.12, 9.0), (0.22, None)]):
+        cell = tmp_path / "vent_insertion" / f"20demos-seed{seed}-pixels84-abc"
+        cell.mkdir(parents=True)
+        (cell / "result.json").write_text(json.dumps({
+            "success_rate": rate, "mean_cycle_time_s": cycle,
+            "observation": {"obs": "pixels", "image_size": 84, "encoder": "abc"}}))
+    text = benchmark.table_from_cells(tmp_path, ["vent_insertion", "cable_2cam"], [0, 1, 2],
+                                      [20, 100], "pixels", 84)
+    assert "encoder abc" in text
+    assert "| ACT (20 demos) | 17 (s0 12, s1 22; paper 44); 9.00 s | not run |" in text
+    assert "| ACT (100 demos) | not run | not run |" in text
