@@ -136,12 +136,29 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pixel_encoder(name: str, image_size: int, *, quiet: bool):
+    """The encoder a pixel dataset is made with: ``default`` (the project's, pretrained once
+    and cached under runs/encoder) or a ResNet weights file."""
+    from reshil.encoder import load_encoder
+    from reshil.settings import EncoderConfig
+
+    if not 16 <= image_size <= 480:
+        raise ValueError(f"--image-size must be in [16, 480], got {image_size}")
+    if name == "default":
+        from reshil.task_tools import default_encoder
+
+        return load_encoder(default_encoder(EncoderConfig(), image_size, progress=not quiet))
+    return load_encoder(name)
+
+
 def _cmd_demos_collect(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from reshil import demos
 
     demos.check_output(args.out, overwrite=args.overwrite)  # before any work or progress bar
+    encoder = None if args.obs == "state" else \
+        _pixel_encoder(args.encoder, args.image_size, quiet=args.quiet)
     with tqdm(total=args.n, desc=f"demos {args.task}", unit="demo", disable=args.quiet,
               file=sys.stderr) as bar:
         def progress(successes: int, attempts: int) -> None:
@@ -150,7 +167,8 @@ def _cmd_demos_collect(args: argparse.Namespace) -> int:
 
         path, metadata = demos.collect(args.task, episodes=args.n, seed=args.seed,
                                        out=args.out, overwrite=args.overwrite,
-                                       progress=progress)
+                                       progress=progress, image_size=args.image_size,
+                                       encoder=encoder)
     print(f"wrote {metadata['episodes']} demonstrations ({metadata['transitions']} "
           f"transitions, {metadata['attempts']} attempts) to {path}")
     return 0
@@ -213,21 +231,12 @@ def _cmd_demos_rerender(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from reshil import demos
-    from reshil.encoder import load_encoder
-    from reshil.settings import EncoderConfig
 
-    if not 16 <= args.image_size <= 480:
-        raise ValueError(f"--image-size must be in [16, 480], got {args.image_size}")
-    if args.encoder == "default":
-        from reshil.task_tools import default_encoder
-
-        weights = default_encoder(EncoderConfig(), args.image_size, progress=not args.quiet)
-    else:
-        weights = args.encoder
+    encoder = _pixel_encoder(args.encoder, args.image_size, quiet=args.quiet)
     _, metadata = demos.load_dataset(args.path)
     bar = tqdm(total=metadata["episodes"], desc="re-render", unit="episode",
                disable=args.quiet, file=sys.stderr)
-    path, renewed = demos.rerender(args.path, args.out, encoder=load_encoder(weights),
+    path, renewed = demos.rerender(args.path, args.out, encoder=encoder,
                                    image_size=args.image_size, overwrite=args.overwrite,
                                    progress=lambda done: bar.update(done - bar.n))
     bar.close()
@@ -577,6 +586,16 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
     collect_parser.add_argument("--out", required=True, help="dataset directory to write")
     collect_parser.add_argument("--overwrite", action="store_true",
                                 help="replace --out if it exists")
+    collect_parser.add_argument("--obs", choices=("state", "pixels"), default="state",
+                                help="state (the default) or pixels: proprioception and each "
+                                     "camera's features through the encoder, what obs=pixels "
+                                     "trains on")
+    collect_parser.add_argument("--image-size", type=int, default=84,
+                                help="--obs pixels: camera images are this many pixels "
+                                     "square (default: 84)")
+    collect_parser.add_argument("--encoder", default="default",
+                                help="--obs pixels: default (the project's encoder, made once "
+                                     "under runs/encoder) or a ResNet weights file")
     collect_parser.add_argument("--quiet", action="store_true", help="no progress bar")
     collect_parser.set_defaults(func=_cmd_demos_collect)
     record_parser = demos_commands.add_parser(

@@ -282,6 +282,30 @@ def test_a_recorded_state_dataset_rerenders_as_the_pixel_dataset_of_its_episodes
         demos.rerender(pixels, tmp_path / "twice", encoder=encoder, image_size=TINY_IMAGE)
 
 
+def test_demos_collect_records_pixel_datasets_from_the_command_line(tmp_path, tiny_encoder,
+                                                                   capsys):
+    encoder = common.load_encoder(tiny_encoder)
+    direct, _ = demos.collect("peg_in_hole_easy", episodes=1, seed=2, out=tmp_path / "direct",
+                              image_size=TINY_IMAGE, encoder=encoder)
+    out = tmp_path / "cli"
+    assert cli.main(["demos", "collect", "--task", "peg_in_hole_easy", "--n", "1", "--seed",
+                     "2", "--out", str(out), "--obs", "pixels", "--image-size",
+                     str(TINY_IMAGE), "--encoder", str(tiny_encoder), "--quiet"]) == 0
+    assert "wrote 1 demonstrations" in capsys.readouterr().out
+    ours, facts = demos.load_dataset(out)
+    theirs, direct_facts = demos.load_dataset(direct)
+    assert facts["observation"] == direct_facts["observation"]
+    assert facts["observation"]["obs"] == "pixels"
+    for key in theirs.keys(True, True):
+        assert torch.equal(ours[key], theirs[key]), key
+    with pytest.raises(SystemExit) as exit:
+        cli.main(["demos", "collect", "--task", "peg_in_hole_easy", "--n", "1", "--out",
+                  str(tmp_path / "bad"), "--obs", "pixels", "--image-size", "8",
+                  "--encoder", str(tiny_encoder)])
+    assert exit.value.code == 2
+    assert "--image-size must be in [16, 480]" in capsys.readouterr().err
+
+
 def test_a_batched_pixel_env_steps_some_sub_envs_and_encodes_them_as_one_env_does(
         tiny_encoder):
     """A partial step (evaluation steps only the sub-envs whose episode runs) writes the
