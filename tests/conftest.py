@@ -1,5 +1,9 @@
 from __future__ import annotations
 
+import importlib.util
+import pathlib
+import sys
+
 import numpy as np
 import pytest
 
@@ -12,6 +16,18 @@ from reshil.base_policy import ACTConfig
 PEG_TASKS = ("peg_in_hole_easy", "peg_in_hole_hard")
 CABLE_TASKS = ("cable_2cam", "cable_3cam")
 TASKS = (*PEG_TASKS, "vent_insertion", *CABLE_TASKS)  # every registered task
+BENCHMARKS = pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(name: str):
+    """``benchmarks/NAME.py`` as a module: the benchmarks are scripts, not a package."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # a dataclass looks its module up while it is defined
+    spec.loader.exec_module(module)
+    return module
+
+
 TINY_ACT = ACTConfig(chunk_size=4, hidden_dim=32, nheads=4, num_encoder_layers=1,
                      num_decoder_layers=1, latent_dim=8, iterations=5, batch_size=16)
 

@@ -156,15 +156,11 @@ def test_frozen_act_is_a_base_policy_for_the_residual_transform(checkpoint):
 def test_the_act_table_rebuilds_from_the_cells_result_files(tmp_path):
     """``benchmarks/base_policy.py --tables-only``: the table from committed result.json
     files alone, per seed, with "not run" where a seed has no cell."""
-    import importlib.util
     import json
-    import pathlib
 
-    root = pathlib.Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("base_policy_benchmark",
-                                                  root / "benchmarks" / "base_policy.py")
-    benchmark = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(benchmark)
+    from conftest import load_benchmark
+
+    benchmark = load_benchmark("base_policy")
     for seed, (rate, cycle) in enumerate([(0.12, 9.0), (0.22, None)]):
         cell = tmp_path / "vent_insertion" / f"20demos-seed{seed}-pixels84-abc"
         cell.mkdir(parents=True)

@@ -1,22 +1,18 @@
 """benchmarks/first_minutes.py: its probe leaves the run as it is, and reads what it says."""
 
 import csv
-import importlib.util
-import pathlib
 
 import pytest
 
 from reshil import cli
 from tests.conftest import tiny  # noqa: F401
 
-SCRIPT = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "first_minutes.py"
+from conftest import load_benchmark
+
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("first_minutes", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("first_minutes")
 
 
 def _rows(path):

@@ -22,10 +22,9 @@ from tensordict import TensorDict
 
 from reshil import buffers, cli, demos, files, run_folder, tasks
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("takeovers", ROOT / "benchmarks" / "takeovers.py")
-takeovers = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(takeovers)
+from conftest import load_benchmark
+
+takeovers = load_benchmark("takeovers")
 
 ERROR_LINE = re.compile(r"^reshil( [\w-]+)*: error: \S.*$")
 

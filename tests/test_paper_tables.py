@@ -3,22 +3,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import pathlib
-import sys
 
 import reshil
 from reshil.config import TrainConfig
 from reshil.run_folder import RunFolder
 
+from conftest import load_benchmark
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("paper_tables",
-                                               ROOT / "benchmarks" / "paper_tables.py")
-paper_tables = importlib.util.module_from_spec(_spec)
-sys.modules["paper_tables"] = paper_tables  # dataclasses look their module up
-_spec.loader.exec_module(paper_tables)
+
+paper_tables = load_benchmark("paper_tables")
 
 
 def _fixture_run(out, task, method, seed, successes, cycles=None, budget_minutes=20.0,
@@ -272,10 +266,7 @@ def test_a_grid_on_a_local_ray_cluster_gives_the_pool_results(tiny, tmp_path):  
 
 
 def test_async_learning_compares_matching_evaluation_points(tmp_path):
-    spec = importlib.util.spec_from_file_location("async_learning",
-                                                  ROOT / "benchmarks" / "async_learning.py")
-    async_learning = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(async_learning)
+    async_learning = load_benchmark("async_learning")
     for kind, successes in (("sync", [0.0, 0.2, 0.6]), ("async", [0.0, 0.4, 0.9])):
         for seed in (0, 1):
             folder = RunFolder(tmp_path / kind / f"seed-{seed}")

@@ -5,8 +5,6 @@ batch, gradient clip and Adam state), or the benchmark times other math."""
 from __future__ import annotations
 
 import copy
-import importlib.util
-import pathlib
 
 import torch
 from tensordict import TensorDict
@@ -14,11 +12,9 @@ from tensordict import TensorDict
 from reshil.learners import TD3Learner
 from reshil.settings import LearnerConfig
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("stacked_runs",
-                                               ROOT / "benchmarks" / "stacked_runs.py")
-stacked_runs = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(stacked_runs)
+from conftest import load_benchmark
+
+stacked_runs = load_benchmark("stacked_runs")
 
 
 def test_the_stacked_update_is_each_run_s_own_update():

@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
-import pathlib
 
 import numpy as np
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("tilt_breakdown",
-                                               ROOT / "benchmarks" / "tilt_breakdown.py")
-tilt_breakdown = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(tilt_breakdown)
+from conftest import load_benchmark
+
+tilt_breakdown = load_benchmark("tilt_breakdown")
 
 
 def test_block_means_average_each_block_of_50_over_seeds():

@@ -4,7 +4,6 @@ determinism, ``reshil train`` and ``reshil eval --policy run:DIR``."""
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import pathlib
 
@@ -15,12 +14,9 @@ import reshil
 from reshil import base_policy, cli, demos, files, recipes, run_folder, train
 from reshil.config import TrainConfig
 
-from conftest import TINY_ACT
+from conftest import TINY_ACT, load_benchmark
 
-_spec = importlib.util.spec_from_file_location(
-    "takeovers", pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "takeovers.py")
-takeovers = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(takeovers)
+takeovers = load_benchmark("takeovers")
 
 
 def _train(capsys, *argv):
