@@ -567,10 +567,12 @@ def figures(data: dict[tuple[str, str], Runs], tasks: list[str],
 # ---------------------------------------------------------------------------- main
 
 def write_tables(out: pathlib.Path, grid: str, tasks: list[str], methods: list[str],
-                 seeds: list[int], budgets: dict[str, int], *, ablation: bool
+                 seeds: list[int], budgets: dict[str, int], *, ablation: bool,
+                 also_figures: pathlib.Path | None = None
                  ) -> tuple[str, list[pathlib.Path]]:
-    """The grid's tables (OUT/tables-GRID.md) and figures (OUT/figures/GRID/) from the runs
-    finished in ``out``; returns the tables' text and the figures' paths."""
+    """The grid's tables (OUT/tables-GRID.md) and figures (OUT/figures/GRID/, and a copy in
+    ``also_figures``) from the runs finished in ``out``; returns the tables' text and the
+    figures' paths."""
     data = load(out, tasks, methods, seeds, budgets)
     if ablation:
         text = "\n\n".join(ablation_table(data, task, methods) for task in tasks)
@@ -584,7 +586,8 @@ def write_tables(out: pathlib.Path, grid: str, tasks: list[str], methods: list[s
             f"Runs: {provenance(out, tasks, methods, seeds, budgets)}.\n\n" + text)
     out.mkdir(parents=True, exist_ok=True)
     files.atomic_write_text(out / f"tables-{grid}.md", text + "\n")
-    return text, figures(data, tasks, methods, out / "figures" / grid)
+    folders = [out / "figures" / grid, *([also_figures] if also_figures else [])]
+    return text, [path for folder in folders for path in figures(data, tasks, methods, folder)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -609,6 +612,9 @@ def main(argv: list[str] | None = None) -> int:
                              "RESULTS/TASK/METHOD/seed-S as it finishes, and build the tables "
                              "and figures there too: a folder to commit, which --tables-only "
                              "--out RESULTS rebuilds from")
+    parser.add_argument("--figures", metavar="FOLDER",
+                        help="also draw the figures into FOLDER (e.g. docs/images/...), "
+                             "beside OUT/figures/GRID")
     parser.add_argument("--tables-only", action="store_true",
                         help="build the tables and figures from the finished runs; run nothing")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -635,9 +641,14 @@ def main(argv: list[str] | None = None) -> int:
         if any(result["returncode"] != 0 for result in results.values()):
             return 1
     folders = [out] if args.keep is None else [out, pathlib.Path(args.keep)]
-    for folder in folders:
-        text, paths = write_tables(folder, args.grid, tasks, methods, args.seeds, budgets,
-                                   ablation=args.grid == "ablation" and not args.methods)
+    paths = []
+    for folder in folders:  # the docs' copy (--figures) from the last: the kept results
+        text, drawn = write_tables(
+            folder, args.grid, tasks, methods, args.seeds, budgets,
+            ablation=args.grid == "ablation" and not args.methods,
+            also_figures=pathlib.Path(args.figures) if args.figures and folder == folders[-1]
+            else None)
+        paths += drawn
     print(text)
     for folder in folders:
         print(f"\ntables: {folder / f'tables-{args.grid}.md'}")

@@ -278,3 +278,18 @@ def test_async_learning_compares_matching_evaluation_points(tmp_path):
     assert "| 1 | 840 | 3360 / 3360 | 30% | 50% |" in table
     assert "| 840 (2) | 2 | 25% | 45% |" in table  # medians of 20/30 and 40/50
     assert "| 1680 (4) | 2 | 65% | 95% |" in table
+
+
+def test_tables_only_rebuilds_tables_and_figures_and_a_copy_of_the_figures(tmp_path, capsys):
+    easy = "peg_in_hole_easy"
+    _fixture_run(tmp_path, easy, "res_hil", 0, [0.5] * 11)
+    assert paper_tables.main(["--grid", "methods", "--tasks", easy, "--out", str(tmp_path),
+                              "--tables-only", "--figures", str(tmp_path / "docs")]) == 0
+    tables = (tmp_path / "tables-methods.md").read_text()
+    assert tables.startswith("Observations: state. Budgets (simulated minutes): "
+                             "peg_in_hole_easy 20.")
+    assert "| Res-HIL | 50 (s0 50) [paper 100] |" in tables  # after 10 minutes
+    for folder in (tmp_path / "figures" / "methods", tmp_path / "docs"):
+        assert (folder / f"{easy}-success_rate.png").is_file()
+    assert "figure: " + str(tmp_path / "docs" / f"{easy}-success_rate.png") in \
+        capsys.readouterr().out
