@@ -39,6 +39,9 @@ def provenance() -> dict:
     source = pathlib.Path(__file__).resolve().parent
     commit = tree = None
     try:
+        # this file tracked there: not some other repository reshil happens to sit in
+        subprocess.run(["git", "-C", str(source), "ls-files", "--error-unmatch",
+                        "__init__.py"], check=True, capture_output=True, timeout=10)
         commit = subprocess.run(["git", "-C", str(source), "rev-parse", "HEAD"], check=True,
                                 capture_output=True, text=True, timeout=10).stdout.strip()
         changes = subprocess.run(["git", "-C", str(source), "status", "--porcelain",

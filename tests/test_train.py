@@ -29,6 +29,16 @@ def _metrics(run_dir):
         return list(csv.DictReader(handle))
 
 
+def test_provenance_names_no_commit_without_a_git_checkout(monkeypatch):
+    def no_git(*args, **kwargs):
+        raise FileNotFoundError("git")
+
+    monkeypatch.setattr(reshil.subprocess, "run", no_git)
+    record = reshil.provenance()
+    assert record["commit"] is None and record["tree"] is None
+    assert record["machine"]["cores"] >= 1 and record["utc"].endswith("+00:00")
+
+
 def test_a_tiny_run_writes_the_run_folder(tiny, tmp_path, capsys):
     run_dir = tmp_path / "run"
     code, out = _train(capsys, "res_hil", *tiny, "--out", str(run_dir))
