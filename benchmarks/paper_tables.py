@@ -237,10 +237,34 @@ def load(out: pathlib.Path, tasks: list[str], methods: list[str], seeds: list[in
     budgets = budgets or {}
     found: dict[tuple[str, str], Runs] = {}
     for task, method, seed, folder in finished(out, tasks, methods, seeds, budgets):
-        rows, budget = folder.read_metrics(), budgets.get(task)
+        rows, budget = _with_final_eval(folder), budgets.get(task)
         found.setdefault((task, method), {})[seed] = \
             rows if budget is None else [row for row in rows if row["transitions"] <= budget]
     return found
+
+
+FINAL_EVAL = "final-eval.json"  # `reshil eval --policy run:DIR --json` of the final policy
+
+
+def _with_final_eval(folder: RunFolder) -> list[dict]:
+    """The run's metric rows; where its last row lacks a metric that a later reshil logs
+    (a run from before it existed) and the folder holds ``final-eval.json``, the last row
+    takes that metric from it. Only if the file evaluated the same policy on the same
+    episodes: its transitions and strict success must be the last row's, else an error."""
+    rows = folder.read_metrics()
+    path = folder.path / FINAL_EVAL
+    if not rows or not path.exists():
+        return rows
+    final, last = json.loads(path.read_text()), rows[-1]
+    if (final["transitions"], final["success_rate"]) != (last["transitions"],
+                                                       last["success_rate"]):
+        raise ValueError(
+            f"{path}: evaluated {final['transitions']} transitions at "
+            f"{final['success_rate']:.0%}, the run's last row has {last['transitions']} "
+            f"at {last['success_rate']:.0%}: not the final evaluation's episodes")
+    missing = {key: final[key] for key in ("success_rate_lenient",)
+               if last.get(key) is None and key in final}
+    return rows[:-1] + [{**last, **missing}] if missing else rows
 
 
 def provenance(out: pathlib.Path, tasks: list[str], methods: list[str], seeds: list[int],
@@ -398,7 +422,7 @@ def tables(data: dict[tuple[str, str], Runs], tasks: list[str], methods: list[st
                cycle, "cycle", percent=False, average=True),
     ]
     lenient = [task for task in tasks if task == "vent_insertion"]
-    if lenient:  # "-": a run from before the metric existed
+    if lenient:  # "-": a run from before the metric existed, without a final-eval.json
         parts.append(_table("Final success counting a lid pushed through the opening (%), "
                             "the paper's footnote", lenient, trained, lenient_final,
                             "final_lenient"))
@@ -423,7 +447,8 @@ def _hil_serl_fails(rows):
 
 
 def _fewer_interventions(rows):
-    return rows["res_hil"][-1]["intervention_ratio"] < rows["hil_serl"][-1]["intervention_ratio"]
+    res_hil, hil_serl = (rows[m][-1]["intervention_ratio"] for m in ("res_hil", "hil_serl"))
+    return None if None in (res_hil, hil_serl) else res_hil < hil_serl
 
 
 def _faster_than_its_base(rows):
@@ -473,8 +498,9 @@ def claims_table(data: dict[tuple[str, str], Runs], tasks: list[str],
                 verdicts[seed] = "?" if verdict is None else "yes" if verdict else "no"
             known = [v for v in verdicts.values() if v in ("yes", "no")]
             per_seed = ", ".join(f"s{seed} {v}" for seed, v in verdicts.items())
-            cells.append(f"{known.count('yes')} of {len(known)} ({per_seed})"
-                         if known else "not run")
+            cells.append(f"{known.count('yes')} of {len(known)} ({per_seed})" if known
+                         else f"cannot tell ({per_seed})" if "?" in verdicts.values()
+                         else "not run")
         lines.append(f"| {claim} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

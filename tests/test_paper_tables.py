@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 import reshil
 from reshil.config import TrainConfig
 from reshil.run_folder import RunFolder
@@ -135,6 +137,36 @@ def test_the_vent_s_lenient_table_reads_its_column(tmp_path):
     assert "| HIL-SERL | 90 (s0 90) [paper 100] |" in lenient
     assert "| Res-HIL | - (s0 -) |" in lenient
     assert "pushed through" not in paper_tables.tables(data, ["peg_in_hole_easy"], ["res_hil"])
+
+
+def test_a_run_from_before_the_lenient_column_reads_its_final_eval_json(tmp_path):
+    vent = "vent_insertion"
+    _fixture_run(tmp_path, vent, "res_hil", 0, [0.5] * 11)  # last row: 16,800 transitions
+    final = RunFolder(paper_tables.Run(vent, "res_hil", 0).folder(tmp_path)).path / \
+        paper_tables.FINAL_EVAL
+    final.write_text(json.dumps({"transitions": 8400, "success_rate": 0.5,
+                                 "success_rate_lenient": 0.6}))
+    data = paper_tables.load(tmp_path, [vent], ["res_hil"], [0])
+    assert data[(vent, "res_hil")][0][-1]["success_rate_lenient"] == 0.6
+    assert data[(vent, "res_hil")][0][-2].get("success_rate_lenient") is None
+    lenient = paper_tables.tables(data, [vent], ["res_hil"]).split("pushed through")[1]
+    assert "| Res-HIL | 60 (s0 60) |" in lenient
+    # another policy's or another budget's evaluation is refused, not read
+    for stale in ({"transitions": 7560, "success_rate": 0.5},
+                  {"transitions": 8400, "success_rate": 0.4}):
+        final.write_text(json.dumps({**stale, "success_rate_lenient": 0.6}))
+        with pytest.raises(ValueError, match="not the final evaluation's episodes"):
+            paper_tables.load(tmp_path, [vent], ["res_hil"], [0])
+
+
+def test_a_claim_without_an_intervention_ratio_cannot_tell(tmp_path):
+    easy = "peg_in_hole_easy"
+    _fixture_run(tmp_path, easy, "res_hil", 0, [0.5] * 11, ratio=0.2)
+    _fixture_run(tmp_path, easy, "hil_serl", 0, [0.5] * 11)  # no ratio logged
+    data = paper_tables.load(tmp_path, [easy], ["res_hil", "hil_serl"], [0])
+    line = [line for line in paper_tables.claims_table(data, [easy], [0]).splitlines()
+            if line.startswith("| Res-HIL's intervention ratio")][0]
+    assert line.endswith("| cannot tell (s0 ?) |")
 
 
 def test_the_paper_s_five_task_average_is_the_mean_of_its_row():
