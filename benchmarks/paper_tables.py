@@ -282,7 +282,9 @@ def provenance(out: pathlib.Path, tasks: list[str], methods: list[str], seeds: l
             commit = (part["commit"] or "no git checkout")[:7]
             commits.add(commit + (" (modified)" if part["tree"] == "modified" else ""))
             dates.add(part["utc"][:10])
-            machines.add(f"{part['machine']['cpu']}, {part['machine']['cores']} cores")
+            machine, features = part["machine"], part["machine"].get("cpu_features")
+            machines.add(f"{machine['cpu']}, {machine['cores']} cores" +
+                         ("" if features is None else f", {features['capability']}"))
     if not commits and not unrecorded:
         return "none finished"
     said = []

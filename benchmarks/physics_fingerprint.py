@@ -54,7 +54,8 @@ def main() -> None:
     if args.steps < 1:
         parser.error("--steps must be positive")
     versions = reshil.library_versions()
-    print(f"mujoco {versions['mujoco']}, dm_control {versions['dm_control']}")
+    print(f"mujoco {versions['mujoco']}, dm_control {versions['dm_control']}, "
+          f"CPU features {reshil.cpu_features()}")
     print("| task | observations after the steps | first camera images |")
     print("|---|---|---|")
     for task in args.tasks:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import pathlib
+import warnings
 
 import torch
 from tensordict import TensorDictBase
@@ -15,6 +16,7 @@ from typing import Callable
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, TransformedEnv
 
+import reshil
 from reshil import base_policy, demos, keys, tasks
 from reshil.buffers import label_demonstrations
 from reshil.config import CONTROL_HZ, ACTConfig, TrainConfig
@@ -107,9 +109,10 @@ def base_checkpoint(task: str, n_demos: int, cache: str | pathlib.Path, act: ACT
                     encoder: pathlib.Path | None = None, image_size: int = 84) -> pathlib.Path:
     """An ACT base policy pretrained with ``act`` (its seed picks the cell and the
     demonstrations) on ``threads`` torch threads on ``demonstrations(...)``, once, and
-    cached. A cached base made with other settings, or another thread count (the weights
-    depend on it: matmul rounding), is refused: its cell is keyed by task, demonstrations,
-    seed and observations only."""
+    cached. A cached base made with other settings, another thread count or on a CPU with
+    other instruction sets (``reshil.cpu_features``; the weights depend on both: matmul
+    rounding) is refused: its cell is keyed by task, demonstrations, seed and observations
+    only."""
     dataset = demonstrations(task, n_demos, act.seed, cache, progress=progress,
                              encoder=encoder, image_size=image_size)
     path = dataset.parent / "act.pt"
@@ -121,6 +124,13 @@ def base_checkpoint(task: str, n_demos: int, cache: str | pathlib.Path, act: ACT
         if made.get("torch_threads") != threads:
             differ.append(f"base.pretrain_threads={made.get('torch_threads')!r} (asked: "
                           f"{threads!r})")
+        here = reshil.cpu_features()
+        if "cpu" not in made:
+            warnings.warn(f"{path} records no CPU instruction sets (pretrained before reshil "
+                          "recorded them): whether this machine would pretrain the same "
+                          "weights cannot be checked", stacklevel=2)
+        elif made["cpu"] != here:
+            differ.append(f"the CPU instruction sets {made['cpu']} (this machine: {here})")
         if differ:
             raise ValueError(f"{path} was pretrained with {', '.join(differ)}; use another "
                              "base.cache, or the settings it was made with")

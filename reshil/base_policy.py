@@ -99,8 +99,10 @@ def pretrain(data: TensorDictBase, metadata: dict, config: ACTConfig = ACTConfig
             "demonstrations": int(metadata["episodes"]), "config": dataclasses.asdict(config),
             # what the observations are (state, or which encoder's pixel features)
             "observation": dict(metadata.get("observation", {"obs": "state"})),
-            # the weights depend on the thread count too (matmul rounding): record both
+            # the weights depend on the thread count and the CPU's instruction sets too
+            # (matmul rounding): record them all
             "libraries": reshil.library_versions(), "torch_threads": torch.get_num_threads(),
+            "cpu": reshil.cpu_features(),
             "stats": stats, "state_dict": model.state_dict()}
 
 

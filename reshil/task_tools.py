@@ -324,12 +324,14 @@ def default_encoder(settings: EncoderConfig, image_size: int, *, progress: bool 
     """The default encoder's file for ``image_size`` images: pretrained once (renders of
     every task's scenes, ``scene_views``; ``reshil.encoder.pretrain_contrastive``) and
     cached under ``settings.cache`` in a cell named by everything that changes its
-    weights: the settings, the image size, the tasks, the thread count and the library
-    versions."""
+    weights: the settings, the image size, the tasks, the thread count, the library
+    versions and the CPU's instruction sets (``reshil.cpu_features``: another CPU pretrains
+    other weights from the same settings)."""
     from reshil import encoder
 
     recipe = {"format": encoder.ENCODER_FORMAT, "image_size": image_size,
               "tasks": reshil_envs.task_names(), "libraries": reshil.library_versions(),
+              "cpu": reshil.cpu_features(),
               **{key: value for key, value in dataclasses.asdict(settings).items()
                  if key not in ("weights", "cache")}}
     key = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]

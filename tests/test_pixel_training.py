@@ -215,6 +215,35 @@ def test_everything_that_changes_the_default_encoder_is_in_its_cache_key(tmp_pat
                      "temperature", "threads", "seed"}
 
 
+def test_the_cpu_s_instruction_sets_are_in_the_default_encoder_s_cache_key(tmp_path,
+                                                                          monkeypatch):
+    import reshil
+
+    made = []
+    monkeypatch.setattr(task_tools, "_make_default_encoder",
+                        lambda path, *args, **kwargs: made.append(path) or path)
+    settings = dataclasses.replace(TINY_ENCODER, cache=str(tmp_path))
+    here = task_tools.default_encoder(settings, 16, progress=False)
+    monkeypatch.setattr(reshil, "cpu_features", lambda: {"capability": "NOT_THIS_ONE",
+                                                         "extensions": [], "overrides": {}})
+    elsewhere = task_tools.default_encoder(settings, 16, progress=False)
+    assert here != elsewhere and made == [here, elsewhere]
+
+
+def test_cpu_features_name_the_kernel_overrides_that_are_set(monkeypatch):
+    import reshil
+
+    for name in reshil.KERNEL_OVERRIDES:
+        monkeypatch.delenv(name, raising=False)
+    plain = reshil.cpu_features()
+    assert plain["capability"] == torch.backends.cpu.get_cpu_capability()
+    assert plain["overrides"] == {} and set(plain["extensions"]) <= {
+        "avx2", "avx512", "avx512_bf16", "vnni", "amx_tile", "amx_fp16"}
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    assert reshil.cpu_features()["overrides"] == {"ONEDNN_MAX_CPU_ISA": "AVX2"}
+    assert reshil.provenance()["machine"]["cpu_features"] == reshil.cpu_features()
+
+
 def test_a_pixel_run_folder_keeps_its_encoder_and_evaluates_from_it(tiny_pixels, tmp_path,
                                                                      capsys, tiny_encoder):
     import json

@@ -11,6 +11,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+import reshil
 from reshil import cli, keys, recipes
 from reshil.config import TrainConfig
 from reshil.loss import SACLossNoEntropyBackup
@@ -179,7 +180,8 @@ def test_a_recipe_on_another_env_trains_and_evaluates_through_the_cli(tmp_path, 
     assert summary["mean_abs_residual"] == float(rows[-1]["mean_abs_residual"]) > 0
 
 
-def test_a_cached_base_made_with_other_act_settings_is_refused_by_name(tiny, tmp_path):
+def test_a_cached_base_made_with_other_act_settings_is_refused_by_name(tiny, tmp_path,
+                                                                        monkeypatch):
     import dataclasses
     import shutil
 
@@ -205,6 +207,21 @@ def test_a_cached_base_made_with_other_act_settings_is_refused_by_name(tiny, tmp
                                          f"{threads + 1}\\)"):
         common.base_checkpoint("peg_in_hole_easy", 2, tmp_path, TINY_ACT,
                                threads=threads + 1, progress=False)
+    # ... and so is one pretrained on a CPU with other instruction sets (other rounding)
+    other_cpu = {"capability": "NOT_THIS_ONE", "extensions": [], "overrides": {}}
+    with monkeypatch.context() as patch:
+        patch.setattr(reshil, "cpu_features", lambda: other_cpu)
+        with pytest.raises(ValueError, match=r"the CPU instruction sets \{'capability': .*"
+                                             r"\(this machine: \{'capability': 'NOT_THIS"):
+            common.base_checkpoint("peg_in_hole_easy", 2, tmp_path, TINY_ACT,
+                                   threads=threads, progress=False)
+    # one from before the record is taken, with a warning that it cannot be checked
+    checkpoint = torch.load(cell / "act.pt", weights_only=True)
+    del checkpoint["cpu"]
+    torch.save(checkpoint, cell / "act.pt")
+    with pytest.warns(UserWarning, match="records no CPU instruction sets"):
+        common.base_checkpoint("peg_in_hole_easy", 2, tmp_path, TINY_ACT, threads=threads,
+                               progress=False)
     # and act.* settings with a given checkpoint are a contradiction
     config = TrainConfig.from_overrides([*tiny, "act.chunk_size=8"])
     with pytest.raises(ValueError, match="act.* settings make a base policy"):
