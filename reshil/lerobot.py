@@ -88,9 +88,9 @@ def export_dataset(source: str | pathlib.Path, out: str | pathlib.Path, *,
 def export_interventions(run_dir: str | pathlib.Path, out: str | pathlib.Path, *,
                          overwrite: bool = False) -> tuple[pathlib.Path, int]:
     """The episodes of a run in which the operator took over at least once, as its last
-    checkpoint's online buffer holds them (whole episodes only: the one still running at
-    the checkpoint is left out), as a LeRobotDataset at ``out``; returns the path and the
-    number of episodes."""
+    checkpoint's online buffer holds them (whole episodes only, ``whole_episodes``: the
+    one still running at the checkpoint is left out, and a full buffer's oldest), as a
+    LeRobotDataset at ``out``; returns the path and the number of episodes."""
     from reshil.config import CONTROL_HZ, TrainConfig
     from reshil.run_folder import RunFolder
 
@@ -107,19 +107,15 @@ def export_interventions(run_dir: str | pathlib.Path, out: str | pathlib.Path, *
         raise ValueError(f"{folder.path}: the online buffer is empty")
     rows = files.load_memmap(online / "rows", what="online transitions").to_tensordict()
     cursor = info.get("writer", {}).get("_cursor", info.get("cursor", 0))  # older: cursor
-    if info["rows"] == config.replay.capacity and cursor:  # full: the oldest row is next
+    full = info["rows"] == config.replay.capacity
+    if full and cursor:  # the oldest row is next
         rows = torch.cat([rows[cursor:], rows[:cursor]])
     if (rows.get(keys.STEPS_TO_NEXT_OBS) != 1).any():
         raise ValueError(f"{folder.path} stored n-step rows (replay.n_step > 1): their next "
                          "observation is not the next frame's")
-    done = rows.get(("next", keys.DONE)).reshape(-1)
-    ends = torch.nonzero(done).reshape(-1).tolist()
-    selected, starts = [], 0
-    for end in ends:
-        episode = rows[starts:end + 1]
-        if episode.get(keys.INTERVENTION).any():
-            selected.append(episode)
-        starts = end + 1
+    episodes = whole_episodes(rows.get(("next", keys.DONE)).reshape(-1), full=full)
+    selected = [rows[episode] for episode in episodes
+                if rows[episode].get(keys.INTERVENTION).any()]
     if not selected:
         raise ValueError(f"{folder.path}: no whole episode in its buffer had a takeover")
     for number, episode in enumerate(selected):
@@ -135,6 +131,17 @@ def export_interventions(run_dir: str | pathlib.Path, out: str | pathlib.Path, *
     path = _write(out, data, task=config.task, fps=CONTROL_HZ,
                   observation_keys=observation_keys, extra=extra, overwrite=overwrite)
     return path, len(selected)
+
+
+def whole_episodes(done: torch.Tensor, *, full: bool) -> list[slice]:
+    """The episodes a ring buffer's rows (oldest first, ``done`` per row) hold whole, as
+    slices. The episode still running at the newest row is left out; so is the oldest
+    one of a full buffer, whose first steps may have been overwritten (a full buffer does
+    not say whether it wrapped, nor where the overwritten episode began)."""
+    ends = torch.nonzero(done).reshape(-1).tolist()
+    starts = [0] + [end + 1 for end in ends[:-1]]
+    episodes = [slice(start, end + 1) for start, end in zip(starts, ends)]
+    return episodes[1:] if full else episodes
 
 
 def _write(out, data: TensorDictBase, *, task: str, fps: int, observation_keys: list,
@@ -471,4 +478,4 @@ def _steps_from(first: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = ["DEFAULT_KEY_MAP", "export_dataset", "export_interventions", "import_dataset",
-           "read_frames"]
+           "read_frames", "whole_episodes"]

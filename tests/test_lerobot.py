@@ -174,3 +174,12 @@ def test_a_runs_takeover_episodes_export(tiny, tmp_path):
     assert np.allclose(np.array(frames["action"])[acted], np.array(frames["action.human"])[acted])
     state, _ = run_folder.RunFolder(run).load_checkpoint()
     assert sum(len(frames["index"]) for _ in [0]) <= state["counters"]["transitions"]
+
+
+def test_only_whole_episodes_of_a_ring_buffer_are_exported():
+    done = torch.tensor([0, 1, 0, 0, 1, 1, 0, 0], dtype=torch.bool)
+    # oldest first: episodes end at rows 1, 4 and 5; rows 6-7 are still running
+    assert lerobot.whole_episodes(done, full=False) == [slice(0, 2), slice(2, 5), slice(5, 6)]
+    # a full buffer's oldest episode may have lost its first steps to the newest rows
+    assert lerobot.whole_episodes(done, full=True) == [slice(2, 5), slice(5, 6)]
+    assert lerobot.whole_episodes(torch.zeros(4, dtype=torch.bool), full=False) == []
