@@ -63,8 +63,8 @@ def main(argv=None) -> int:
     parser.add_argument("--json", action="store_true", help="print JSON lines")
     args = parser.parse_args(argv)
     out = pathlib.Path(args.out)
-    print(f"| utd | steps | median period (ms) | vs 1/7 s | p99 (ms) | max (ms) | late steps "
-          f"| actor -> learner | updates | wall (s) |\n|---|---|---|---|---|---|---|---|---|---|",
+    print("| utd | steps | median period (ms) | vs 1/7 s | p99 (ms) | max (ms) | late steps "
+          "| actor -> learner | updates | wall (s) |\n|---|---|---|---|---|---|---|---|---|---|",
           flush=True)
     for utd in args.utd:
         row = run(args.steps, utd, args.seed, out, args.task)

@@ -297,8 +297,9 @@ def envs(config: TrainConfig, make_base: Callable[..., TensorDictModuleBase]) ->
             random_states["operator"] = operator.random_state
             watched["operator"] = operator
 
-        def episode_start() -> dict:
+        def start_states() -> dict:
             return {name: part.episode_start_state for name, part in watched.items()}
+        episode_start = start_states
     eval_env = evaluation_env(config, make_base)
     # Per-step observation noise (the cable's) draws from the evaluation envs' generators:
     # saved too, so that a resumed run evaluates as the uninterrupted one.
