@@ -342,6 +342,21 @@ def drop_logged_after(log_dir: pathlib.Path, transitions: int) -> None:
         files.atomic_write_text(path, "".join(kept))
 
 
+def forget_logged_after(logger, log_dir: pathlib.Path, transitions: int) -> None:
+    """Before a resumed run logs again what it logged after its checkpoint: TorchRL's CSV
+    files keep one row per step up to ``transitions`` (``drop_logged_after``), and a
+    TensorBoard logger's next event file opens with TensorBoard's purge marker at
+    ``transitions + 1`` (``SummaryWriter``'s ``purge_step``: readers drop the events at
+    and after it written before it). W&B and MLflow keep what they have."""
+    drop_logged_after(log_dir, transitions)
+    from torchrl.record.loggers.tensorboard import TensorboardLogger
+
+    if isinstance(logger, TensorboardLogger):
+        writer = logger.experiment
+        writer.purge_step = transitions + 1
+        writer.close()  # the next scalar reopens it: a new file, the marker first
+
+
 # The packages each TorchRL logger backend imports (MLFlowLogger logs hyperparameters
 # through omegaconf); each backend is an extra of reshil's of its name.
 LOGGER_PACKAGES = {"csv": (), "tensorboard": ("tensorboard",), "wandb": ("wandb",),

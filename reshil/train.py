@@ -33,7 +33,7 @@ from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
 from reshil.evaluation import evaluate_actor, film_actor
 from reshil.learners import LOSS_TERMS, SACLearner, TD3Learner
 from reshil.report import percent
-from reshil.run_folder import (POLICY_FORMAT, STATE_FORMAT, RunFolder, drop_logged_after,
+from reshil.run_folder import (POLICY_FORMAT, STATE_FORMAT, RunFolder, forget_logged_after,
                                hyperparameters, log_row)
 
 
@@ -264,7 +264,7 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
         _keep_base(setup, folder)
         folder.write_config(recipe, config, {"policy_file": setup.policy_file})
     if logger is not None:
-        drop_logged_after(folder.path / "logs", counters.transitions if rows else -1)
+        forget_logged_after(logger, folder.path / "logs", counters.transitions if rows else -1)
         if not rows:  # a new run (or one that never reached its first row): log its config
             logger.log_hparams(hyperparameters(recipe, config))
     collection = Collection(setup) if setup.env is not None else None  # None: async

@@ -271,6 +271,29 @@ def test_the_csv_logger_has_one_row_per_step_after_a_resume(tiny, tmp_path, caps
     assert steps == ["0", "30", "60"]
 
 
+def test_tensorboard_reads_each_step_once_after_a_resume(tmp_path):
+    """A run that logged past its checkpoint (at 30) logs those steps again on resuming:
+    TensorBoard's reader keeps only the resumed run's values."""
+    pytest.importorskip("tensorboard")  # the dev extra installs it
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    stopped = run_folder.make_logger("tensorboard", tmp_path, "res_hil")
+    for step in (0, 30, 60, 90):
+        stopped.log_scalar("success_rate", 0.1, step=step)
+    stopped.experiment.close()
+    resumed = run_folder.make_logger("tensorboard", tmp_path, "res_hil")
+    run_folder.forget_logged_after(resumed, tmp_path / "logs", 30)
+    for step in (60, 90):
+        resumed.log_scalar("success_rate", 0.9, step=step)
+    resumed.experiment.close()
+    folders = {path.parent for path in (tmp_path / "logs").rglob("events.out.tfevents.*")}
+    assert len(folders) == 1
+    accumulator = EventAccumulator(str(folders.pop()))
+    accumulator.Reload()
+    assert [(event.step, pytest.approx(event.value)) for event in
+            accumulator.Scalars("success_rate")] == [(0, 0.1), (30, 0.1), (60, 0.9), (90, 0.9)]
+
+
 def test_every_metric_and_the_config_go_through_the_chosen_logger(tiny, tmp_path, capsys):
     """logger=tensorboard: TensorBoard's event files hold each metrics.csv column with a
     value, at each row's transitions, and the resolved config as hyperparameters."""
