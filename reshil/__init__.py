@@ -47,7 +47,8 @@ def cpu_features() -> dict:
 
     # torch.cpu's checks are the cpuinfo queries its own dispatch uses; they are private,
     # and this torch is pinned (constraints.txt)
-    extensions = {"avx2": torch.cpu._is_avx2_supported, "avx512": torch.cpu._is_avx512_supported,
+    extensions = {"avx2": torch.cpu._is_avx2_supported,
+                  "avx512": torch.cpu._is_avx512_supported,
                   "avx512_bf16": torch.cpu._is_avx512_bf16_supported,
                   "vnni": torch.cpu._is_vnni_supported,
                   "amx_tile": torch.cpu._is_amx_tile_supported,
@@ -60,9 +61,9 @@ def cpu_features() -> dict:
 
 def provenance() -> dict:
     """Where and when a result is being made: the UTC time, the machine (CPU model, core
-    count, system, ``cpu_features``) and, for reshil run from a git checkout, its commit and whether the
-    checkout's tracked files differ from it (``commit`` and ``tree`` are None for an
-    installed copy). Recorded in every run's config.json, so a table built from runs can
+    count, system, ``cpu_features``) and, for reshil run from a git checkout, its commit
+    and whether the checkout's tracked files differ from it (``commit`` and ``tree`` are
+    None for an installed copy). Recorded in every run's config.json, so a table built from runs can
     say which commit, date and machine gave each."""
     source = pathlib.Path(__file__).resolve().parent
     commit = tree = None
