@@ -267,6 +267,23 @@ def _with_final_eval(folder: RunFolder) -> list[dict]:
     return rows[:-1] + [{**last, **missing}] if missing else rows
 
 
+def compute_table(out: pathlib.Path, tasks: list[str], methods: list[str], seeds: list[int],
+                  budgets: dict[str, int] | None = None) -> str:
+    """The CPU minutes of each finished run's training process (timing.json's ``cpu_s``),
+    the cost of a cell whatever else shared the machine or how long the run was stopped:
+    a wall clock counts both. A run extended for another grid counts its extension; "-":
+    a run from before the count (or resumed from a checkpoint from before it)."""
+    cpu: dict[tuple[str, str], dict[int, float | None]] = {}
+    for task, method, seed, folder in finished(out, tasks, methods, seeds, budgets):
+        path = folder.path / "timing.json"
+        seconds = (files.read_json(path, what="the run's timing").get("cpu_s")
+                   if path.is_file() else None)
+        cpu.setdefault((task, method), {})[seed] = None if seconds is None else seconds / 60
+    return _table("CPU minutes per run (the training process, all its threads)", tasks,
+                  [m for m in methods if m not in FROZEN], lambda task, method:
+                  cpu.get((task, method)), None, percent=False)
+
+
 def provenance(out: pathlib.Path, tasks: list[str], methods: list[str], seeds: list[int],
                budgets: dict[str, int] | None = None) -> str:
     """Which commits, dates and machines the finished runs ran at, from their config.json
@@ -608,6 +625,7 @@ def write_tables(out: pathlib.Path, grid: str, tasks: list[str], methods: list[s
         text = tables(data, tasks, methods)
         if set(ONLINE) | {"act_100"} <= set(methods):
             text += "\n\n" + claims_table(data, tasks, seeds)
+    text += "\n\n" + compute_table(out, tasks, methods, seeds, budgets)
     minutes = ", ".join(f"{task} {budgets[task] / TRANSITIONS_PER_MINUTE:g}" for task in tasks)
     text = (f"Observations: {observation_modes(out, tasks, methods, seeds, budgets)}. "
             f"Budgets (simulated minutes): {minutes}.\n\n"

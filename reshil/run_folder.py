@@ -217,14 +217,16 @@ class RunFolder:
         files.atomic_write_text(self.metrics, text.getvalue())
 
     def write_timing(self, counters: Counters, wall_s: float) -> None:
-        """timing.json: the run's ``wall_s`` seconds so far, split by phase."""
+        """timing.json: the run's ``wall_s`` seconds so far, split by phase, and its CPU
+        seconds (``cpu_s``: None for a run resumed from before they were counted)."""
         phases = {name: round(getattr(counters, f"{name}_s"), 1)
                   for name in ("collect", "update", "evaluate", "checkpoint")}
         other = wall_s - sum(phases.values())
         files.atomic_write_json(self.path / "timing.json", {
             "transitions": counters.transitions, "wall_s": round(wall_s, 1),
             **{f"{name}_s": value for name, value in phases.items()},
-            "other_s": round(max(other, 0.0), 1)})
+            "other_s": round(max(other, 0.0), 1),
+            "cpu_s": None if counters.cpu_s is None else round(counters.cpu_s, 1)})
 
     def latest_checkpoint(self) -> pathlib.Path | None:
         pointer = self.checkpoints / "LATEST"

@@ -134,6 +134,10 @@ class Counters:
     update_s: float = 0.0
     evaluate_s: float = 0.0
     checkpoint_s: float = 0.0
+    # CPU seconds of the training process, all its threads (in async mode not the actor
+    # process's): unlike the wall clock, not inflated while the process is stopped or
+    # waits for a core. None: resumed from a checkpoint from before it was counted.
+    cpu_s: float | None = None
 
 
 def count_takeovers(counters: Counters, intervention: torch.Tensor,
@@ -269,11 +273,19 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
             logger.log_hparams(hyperparameters(recipe, config))
     collection = Collection(setup) if setup.env is not None else None  # None: async
     started = time.perf_counter() - counters.wall_s
+    if not rows:
+        counters.cpu_s = 0.0  # counted from the start
+    cpu_started = time.process_time() - (counters.cpu_s or 0.0)
+
+    def count_cpu() -> None:
+        if counters.cpu_s is not None:
+            counters.cpu_s = time.process_time() - cpu_started
     terms: list[dict] = []
     live = {"success": "-"}  # the progress bar's: last evaluation, and this window's ratio
 
     def evaluate_log_checkpoint() -> None:
         counters.wall_s = time.perf_counter() - started
+        count_cpu()
         clock = time.perf_counter()
         result = evaluate_actor(setup)
         counters.evaluate_s += time.perf_counter() - clock
@@ -362,6 +374,7 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
     clock = time.perf_counter()
     _film_final(setup, config, folder)
     counters.evaluate_s += time.perf_counter() - clock
+    count_cpu()
     folder.write_timing(counters, time.perf_counter() - started)
     return rows
 

@@ -169,6 +169,19 @@ def test_a_claim_without_an_intervention_ratio_cannot_tell(tmp_path):
     assert line.endswith("| cannot tell (s0 ?) |")
 
 
+def test_the_compute_table_gives_each_run_s_cpu_minutes(tmp_path):
+    easy = "peg_in_hole_easy"
+    for seed, timing in ((0, {"cpu_s": 600.0}), (1, {"cpu_s": 900.0}), (2, {})):
+        _fixture_run(tmp_path, easy, "res_hil", seed, [0.5] * 11)
+        folder = RunFolder(paper_tables.Run(easy, "res_hil", seed).folder(tmp_path))
+        (folder.path / "timing.json").write_text(json.dumps({"wall_s": 5000.0, **timing}))
+    _fixture_run(tmp_path, easy, "act", 0, [0.4] * 11)  # evaluated, not trained: no row
+    text = paper_tables.compute_table(tmp_path, [easy], ["act", "res_hil"], [0, 1, 2])
+    # seed 2 predates the count ("-"); the mean is over the seeds that have one
+    assert "| Res-HIL | 12.50 (s0 10.00, s1 15.00, s2 -) |" in text
+    assert "ACT" not in text
+
+
 def test_the_paper_s_five_task_average_is_the_mean_of_its_row():
     for method, average in paper_tables.PAPER["cycle_average"].items():
         row = paper_tables.PAPER["cycle"][method]

@@ -84,6 +84,7 @@ def test_a_tiny_run_writes_the_run_folder(tiny, tmp_path, capsys):
     phases = [timing[f"{name}_s"] for name in ("collect", "update", "evaluate", "checkpoint")]
     assert min(phases) >= 0 and timing["evaluate_s"] > 0 and timing["update_s"] > 0
     assert sum(phases) + timing["other_s"] == pytest.approx(timing["wall_s"], abs=0.5)
+    assert timing["cpu_s"] > 0  # the process's CPU seconds, beside the wall clock
 
     # `reshil eval --task T --policy run:DIR` is the loop's own evaluation of the final
     # policy: the same fixed configurations, the same base + residual, the same numbers.
@@ -155,10 +156,13 @@ def test_resume_continues_a_stopped_run_exactly(stop_at, tiny, tmp_path, capsys,
     if stop_at:
         assert len(state["episode"]["actions"]) > 0  # stopped mid-episode: it is replayed
 
+    stopped_cpu = state["counters"]["cpu_s"]
     code, out = _train(capsys, "--resume", str(run_dir))
     assert code == 0, out.err
     assert _without_wall_clock(_metrics(run_dir)) == \
         _without_wall_clock(_metrics(tmp_path / "whole"))
+    # the CPU seconds go on from the checkpoint's
+    assert json.loads((run_dir / "timing.json").read_text())["cpu_s"] > stopped_cpu > 0
     state, folder = run_folder.RunFolder(run_dir).load_checkpoint()
     whole, whole_folder = run_folder.RunFolder(tmp_path / "whole").load_checkpoint()
     assert state["counters"]["transitions"] == 60
