@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import dataclasses
-import json
 import os
 import pathlib
 import statistics
@@ -253,9 +252,9 @@ def _with_final_eval(folder: RunFolder) -> list[dict]:
     episodes: its transitions and strict success must be the last row's, else an error."""
     rows = folder.read_metrics()
     path = folder.path / FINAL_EVAL
-    if not rows or not path.exists():
+    if not rows or not path.is_file():
         return rows
-    final, last = json.loads(path.read_text()), rows[-1]
+    final, last = files.read_json(path, what="the final policy's evaluation"), rows[-1]
     if (final["transitions"], final["success_rate"]) != (last["transitions"],
                                                        last["success_rate"]):
         raise ValueError(
