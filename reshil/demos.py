@@ -117,10 +117,15 @@ def save_dataset(path: str | pathlib.Path, data: TensorDictBase, metadata: dict,
 
 
 # metadata.json: each key a dataset must have, and its type.
-METADATA_TYPES = {"schema": int, "task": str, "seed": int, "episodes": int,
+# An imported dataset's seed is null: it was not drawn from this project's seeded
+# configuration stream, so there is no seed to record.
+METADATA_TYPES = {"schema": int, "task": str, "seed": (int, type(None)), "episodes": int,
                   "transitions": int, "attempts": int, "observation_keys": list,
                   "observation_dim": int, "action_dim": int, "control_hz": (int, float),
                   "reshil_version": str, "created": str}
+
+
+_TYPE_NAMES = {"seed": "an int or null", "control_hz": "a number"}
 
 
 def _check_metadata(metadata, meta_file: pathlib.Path) -> dict:
@@ -138,9 +143,9 @@ def _check_metadata(metadata, meta_file: pathlib.Path) -> dict:
                                   f"pixels, got {observation!r}")
     for name, kind in METADATA_TYPES.items():
         value = metadata.get(name)
-        if not isinstance(value, kind) or isinstance(value, bool):
+        if name not in metadata or not isinstance(value, kind) or isinstance(value, bool):
             raise files.DataFileError(f"{meta_file}: {name!r} is missing or not "
-                                      f"{getattr(kind, '__name__', 'a number')}")
+                                      f"{_TYPE_NAMES.get(name, getattr(kind, '__name__', ''))}")
     for name in ("episodes", "transitions", "attempts", "observation_dim", "action_dim",
                  "control_hz"):
         if metadata[name] < 1:
@@ -246,9 +251,10 @@ def film(path: str | pathlib.Path, episode: int, out: str | pathlib.Path, *,
                   for index in range(steps)]
         written = video.write_mp4(frames, out)
         return {"path": str(written), "episode": episode, "steps": steps, "replayed": False}
+    starts = _episode_starts(metadata, path)
     env = tasks.load(metadata["task"], seed=metadata["seed"])
     filmer = video.Filmer(env, size=size, driver=_driver(metadata))
-    configs = _episode_configs(env, metadata, path)
+    configs = _episode_configs(env, metadata, starts)
     for _ in range(episode):
         next(configs)
     _replay(env, next(configs), rows[keys.ACTION], path, episode,
@@ -260,17 +266,24 @@ def film(path: str | pathlib.Path, episode: int, out: str | pathlib.Path, *,
     return {"path": str(written), "episode": episode, "steps": steps, "replayed": True}
 
 
-def _episode_configs(env, metadata: dict, path):
+def _episode_starts(metadata: dict, path) -> list:
+    """Where each recorded episode started in the seeded stream of configurations, or a
+    one-line error for a dataset that cannot be replayed."""
+    starts = metadata.get("episode_attempts")
+    if (metadata["seed"] is None or not isinstance(starts, list)
+            or len(starts) != metadata["episodes"]):
+        raise files.DataFileError(f"{path} does not record where each episode started "
+                                  "(metadata.json: seed and episode_attempts; datasets "
+                                  "collected before they were kept, and imported ones, do "
+                                  "not): collect it again to replay it")
+    return starts
+
+
+def _episode_configs(env, metadata: dict, starts: list):
     """Each recorded episode's initial configuration, in episode order (from the
     dataset's ``episode_attempts`` and ``demonstration_configs(seed)``)."""
     from reshil import tasks
 
-    starts = metadata.get("episode_attempts")
-    if not isinstance(starts, list) or len(starts) != metadata["episodes"]:
-        raise files.DataFileError(f"{path} does not record where each episode started "
-                                  "(metadata.json: episode_attempts; datasets collected "
-                                  "before it was kept, and imported ones, do not): collect "
-                                  "it again to replay it")
     stream, position = tasks.demonstration_configs(env, metadata["seed"]), 0
     for attempt in starts:
         for _ in range(int(attempt) - position):
@@ -317,11 +330,12 @@ def rerender(path: str | pathlib.Path, out: str | pathlib.Path, *, encoder,
     out = check_output(out, overwrite=overwrite)
     if metadata.get("observation", STATE_OBSERVATION) != STATE_OBSERVATION:
         raise ValueError(f"{path} does not hold state observations: nothing to re-render")
+    starts = _episode_starts(metadata, path)
     env = tasks.load(metadata["task"], seed=metadata["seed"], obs="pixels",
                      image_size=image_size)
     flatten = tasks.observation_function(env, encoder)
     observations = []
-    for episode, config in enumerate(_episode_configs(env, metadata, path)):
+    for episode, config in enumerate(_episode_configs(env, metadata, starts)):
         rows = data[data["episode"] == episode]
         seen = []
         _replay(env, config, rows[keys.ACTION], path, episode,

@@ -408,7 +408,8 @@ def import_dataset(source: str | pathlib.Path, out: str | pathlib.Path, *, task:
                          f"entries; {task}'s action has {tasks.ACTION_DIM}")
     episodes = int(data["episode"].max()) + 1
     metadata = {
-        "schema": demos.SCHEMA, "task": task, "seed": 0, "episodes": episodes,
+        # no seed: the episodes were not drawn from this project's seeded configurations
+        "schema": demos.SCHEMA, "task": task, "seed": None, "episodes": episodes,
         "transitions": data.shape[0], "attempts": episodes,
         "observation": demos.observation_facts("state"),
         "observation_keys": observation_keys, "observation_dim": dim,

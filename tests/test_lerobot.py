@@ -13,7 +13,7 @@ import torch
 pa = pytest.importorskip("pyarrow")  # the lerobot extra (installed by the dev extra)
 import pyarrow.parquet as pq  # noqa: E402
 
-from reshil import base_policy, cli, demos, lerobot, run_folder, task_tools  # noqa: E402
+from reshil import base_policy, cli, demos, files, lerobot, run_folder, task_tools  # noqa: E402
 from reshil.tasks import SUCCESS_REWARD  # noqa: E402
 
 from conftest import TINY_ACT  # noqa: E402
@@ -52,6 +52,10 @@ def test_the_round_trip_gives_the_same_transitions(dataset, tmp_path):
     back, _ = demos.load_dataset(path)
     _same(original.to_tensordict(), back.to_tensordict())
     assert metadata["observation_keys"] == saved["observation_keys"]
+    # drawn from no seeded configuration stream: no seed, and no replay in the simulator
+    assert metadata["seed"] is None and demos.summary(path)["seed"] is None
+    with pytest.raises(files.DataFileError, match="does not record where each episode"):
+        demos.film(path, 0, tmp_path / "episode.mp4")
 
 
 def test_missing_columns_are_filled_and_columns_are_mapped(dataset, tmp_path):
