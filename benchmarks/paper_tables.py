@@ -6,6 +6,7 @@ simulated minutes, one line per method, the ACT-20/100 levels dashed).
     python benchmarks/paper_tables.py --grid ablation                    # easy, 4 variants
     python benchmarks/paper_tables.py --grid methods --tasks peg_in_hole_easy peg_in_hole_hard
     python benchmarks/paper_tables.py --grid methods --tables-only        # from what is there
+    python benchmarks/paper_tables.py --grid methods --status             # what is left, CPU h
 
 Each run writes its own folder, OUT/TASK/METHOD/seed-S (``reshil train``'s run folder:
 metrics.csv is the run's CSV; its output goes to OUT/logs/). A grid resumes: finished runs are
@@ -208,6 +209,69 @@ def run_grid(runs: list[Run], out: pathlib.Path, overrides: list[str], *, worker
     for run in failed:
         print(f"FAILED: {run} (see {run.log(out)})", file=sys.stderr)
     return results
+
+
+def _progress(run_dir: pathlib.Path) -> tuple[int, dict[str, float]]:
+    """The transitions a run folder's metrics reached (0: none yet), and its training's
+    seconds per transition so far (timing.json): ``cpu`` where it counted its CPU
+    seconds, ``wall`` where it has a wall clock."""
+    rows = RunFolder(run_dir).read_metrics()
+    path = run_dir / "timing.json"
+    timing = files.read_json(path, what="the run's timing") if path.is_file() else {}
+    transitions = timing.get("transitions") or 0
+    rates = {kind: timing[f"{kind}_s"] / transitions for kind in ("cpu", "wall")
+             if transitions > 0 and timing.get(f"{kind}_s") is not None}
+    return (rows[-1]["transitions"] if rows else 0), rates
+
+
+def grid_status(runs: list[Run], out: pathlib.Path, budgets: dict[str, int]) -> str:
+    """What ``run_grid`` would still run, per task and method, as a markdown table: seeds
+    finished, stopped (with how far they got) and not started, and the CPU minutes left.
+
+    The estimate is the transitions left times a median of seconds per transition of the
+    grid's runs (timing.json), the first of: the same task and method's CPU seconds
+    (``cpu_s``, whatever else shared the machine), the method's CPU seconds on the other
+    tasks (marked ``*``), then the same two from wall clocks (marked ``<=``: a wall clock
+    also counts the time a run waited or was stopped, so it bounds the cost from above).
+    The ACT rows' cost is their base's pretraining, which no run folder records: "?"."""
+    rates: dict[tuple[str, str, str], list[float]] = {}
+    cells: dict[tuple[str, str], dict] = {}
+    for run in runs:
+        reached, measured = _progress(run.folder(out))
+        for kind, rate in measured.items():
+            rates.setdefault((kind, run.task, run.method), []).append(rate)
+            rates.setdefault((kind, "*", run.method), []).append(rate)
+        budget = budgets.get(run.task) or TrainConfig(task=run.task).budget_transitions()
+        state = status(run.folder(out), budgets.get(run.task))
+        cell = cells.setdefault((run.task, run.method),
+                                {"done": [], "partial": [], "missing": [], "left": 0})
+        cell[state].append(f"s{run.seed}" + (f" ({reached / TRANSITIONS_PER_MINUTE:g} min)"
+                                             if state == "partial" and reached else ""))
+        if state != "done":
+            cell["left"] += budget - (reached if state == "partial" else 0)
+    lines = ["| task | method | finished | stopped (reached) | not started | CPU minutes left |",
+             "|---|---|---|---|---|---|"]
+    total, unknown = 0.0, 0
+    for (task, method), cell in cells.items():
+        sources = [(kind, where) for kind in ("cpu", "wall") for where in (task, "*")
+                   if (kind, where, method) in rates]
+        if not cell["left"]:
+            estimate = "0"
+        elif method in FROZEN or not sources:
+            estimate, unknown = "?", unknown + 1
+        else:
+            kind, where = sources[0]
+            minutes = cell["left"] * statistics.median(rates[kind, where, method]) / 60
+            total += minutes
+            estimate = ("<= " if kind == "wall" else "") + f"{minutes:.0f}" + \
+                ("*" if where == "*" else "")
+        lines.append(f"| {task} | {method} | {', '.join(cell['done']) or '-'} | "
+                     f"{', '.join(cell['partial']) or '-'} | "
+                     f"{', '.join(cell['missing']) or '-'} | {estimate} |")
+    lines.append(f"\nAbout {total / 60:.1f} CPU hours left, estimated as above (one run per "
+                 "core: divide by --workers for the wall time)" +
+                 (f", plus {unknown} cell(s) of unknown cost (?)" if unknown else "") + ".")
+    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------- tables
@@ -662,6 +726,9 @@ def main(argv: list[str] | None = None) -> int:
                              "beside OUT/figures/GRID")
     parser.add_argument("--tables-only", action="store_true",
                         help="build the tables and figures from the finished runs; run nothing")
+    parser.add_argument("--status", action="store_true",
+                        help="say what the grid in OUT still has to run and its estimated "
+                             "CPU minutes; run nothing")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
 
@@ -670,9 +737,12 @@ def main(argv: list[str] | None = None) -> int:
                            else ["peg_in_hole_easy"])
     out = pathlib.Path(args.out)
     budgets = {task: grid_budget(args.grid, task, overrides) for task in tasks}
+    runs = [Run(task, method, seed) for task in tasks for method in methods
+            for seed in args.seeds]
+    if args.status:
+        print(grid_status(runs, out, budgets))
+        return 0
     if not args.tables_only:
-        runs = [Run(task, method, seed) for task in tasks for method in methods
-                for seed in args.seeds]
         start = time.perf_counter()
         chosen = any(item.split("=", 1)[0] in BUDGET_KEYS for item in overrides)
         defaults = [] if chosen or args.grid != "ablation" else \

@@ -182,6 +182,43 @@ def test_the_compute_table_gives_each_run_s_cpu_minutes(tmp_path):
     assert "ACT" not in text
 
 
+def test_the_status_says_what_is_left_and_its_cpu_minutes(tmp_path, capsys):
+    easy, vent = "peg_in_hole_easy", "vent_insertion"
+
+    def timing(run, **seconds):
+        (run.folder(tmp_path) / "timing.json").write_text(json.dumps(
+            {"transitions": 8400, **seconds}))
+
+    done, stopped = (paper_tables.Run(easy, "res_hil", seed) for seed in (0, 1))
+    _fixture_run(tmp_path, easy, "res_hil", 0, [0.5] * 11)  # 20 minutes, 8,400 transitions
+    timing(done, cpu_s=840.0, wall_s=8400.0)  # 0.1 CPU s per transition
+    _fixture_run(tmp_path, easy, "res_hil", 1, [0.5] * 3)  # stopped at 4 minutes (1,680)
+    (stopped.folder(tmp_path) / "checkpoints").mkdir()
+    (stopped.folder(tmp_path) / "checkpoints" / "LATEST").write_text("transitions-00001680")
+    hil = paper_tables.Run(easy, "hil_serl", 0)
+    _fixture_run(tmp_path, easy, "hil_serl", 0, [0.5] * 11)
+    timing(hil, wall_s=1680.0)  # no CPU count: its wall clock, 0.2 s per transition
+    runs = [paper_tables.Run(task, method, seed) for task in (easy, vent)
+            for method in ("act", "res_hil", "hil_serl") for seed in (0, 1, 2)]
+    budgets = {easy: 20 * 420, vent: 45 * 420}
+    rows = {tuple(cells[:2]): cells[2:] for cells in (
+        [cell.strip() for cell in line.strip("|").split("|")]
+        for line in paper_tables.grid_status(runs, tmp_path, budgets).splitlines()
+        if line.startswith(("| peg", "| vent")))}
+    # easy Res-HIL: 6,720 + 8,400 transitions left at 0.1 s = 25.2 minutes
+    assert rows[easy, "res_hil"] == ["s0", "s1 (4 min)", "s2", "25"]
+    # easy HIL-SERL: 2 x 8,400 at 0.2 s from a wall clock, an upper bound
+    assert rows[easy, "hil_serl"] == ["s0", "-", "s1, s2", "<= 56"]
+    # the vent, nothing run: the same methods' rates on the easy task, 3 x 18,900
+    assert rows[vent, "res_hil"] == ["-", "-", "s0, s1, s2", "94*"]
+    assert rows[vent, "hil_serl"] == ["-", "-", "s0, s1, s2", "<= 189*"]
+    assert rows[vent, "act"] == ["-", "-", "s0, s1, s2", "?"]  # its cost is the base's
+    assert paper_tables.main(["--grid", "methods", "--tasks", easy, "--methods", "res_hil",
+                              "--out", str(tmp_path), "--status"]) == 0
+    assert "| peg_in_hole_easy | res_hil | s0 | s1 (4 min) | s2 | 25 |" in \
+        capsys.readouterr().out
+
+
 def test_the_paper_s_five_task_average_is_the_mean_of_its_row():
     for method, average in paper_tables.PAPER["cycle_average"].items():
         row = paper_tables.PAPER["cycle"][method]
