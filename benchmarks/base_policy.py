@@ -29,7 +29,7 @@ import torch
 
 import reshil
 from reshil import base_policy, demos, files, settings, task_tools, tasks
-from reshil_recipes.common import cache_cell
+from reshil_recipes.common import PRETRAIN_STATE, cache_cell
 
 PAPER = {  # the paper's Table II (final success, %)
     "ACT (20 demos)": {"peg_in_hole_easy": 36, "peg_in_hole_hard": 28, "vent_insertion": 44,
@@ -61,11 +61,14 @@ def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: i
                       encoder=encoder)
     collected = time.perf_counter()
     checkpoint_path = cell / "act.pt"
+    resumed = (cell / PRETRAIN_STATE).is_file()  # then pretrain_s is the rest's time only
     if not checkpoint_path.is_file():
         data, metadata = demos.load_dataset(dataset)
         config = base_policy.ACTConfig(iterations=iterations, seed=seed)
-        base_policy.save_checkpoint(checkpoint_path,
-                                    base_policy.pretrain(data, metadata, config))
+        state = cell / PRETRAIN_STATE  # a stopped grid's pretraining continues from it
+        base_policy.save_checkpoint(checkpoint_path, base_policy.pretrain(
+            data, metadata, config, state_file=state))
+        state.unlink(missing_ok=True)
     trained = time.perf_counter()
     summary = task_tools.evaluate(task, f"base:{checkpoint_path}", episodes=episodes, seed=0,
                                   encoder=encoder)
@@ -73,6 +76,7 @@ def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: i
               "observation": observation,
               "libraries": reshil.library_versions(), "provenance": reshil.provenance(),
               "collect_s": collected - start, "pretrain_s": trained - collected,
+              "pretrain_resumed": resumed,
               "eval_s": time.perf_counter() - trained}
     files.atomic_write_json(result_file, result)
     return result

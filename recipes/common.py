@@ -104,6 +104,9 @@ def demonstrations(task: str, n_demos: int, seed: int, cache: str | pathlib.Path
     return dataset
 
 
+PRETRAIN_STATE = "pretrain-state.pt"  # a cell's resumable pretraining, until act.pt is written
+
+
 def base_checkpoint(task: str, n_demos: int, cache: str | pathlib.Path, act: ACTConfig, *,
                     threads: int = 1, progress: bool = True,
                     encoder: pathlib.Path | None = None, image_size: int = 84) -> pathlib.Path:
@@ -139,13 +142,19 @@ def base_checkpoint(task: str, n_demos: int, cache: str | pathlib.Path, act: ACT
     bar = _bar(act.iterations, f"pretrain ACT on {n_demos} demos", "it", progress)
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
+    # A stopped pretraining (ACT-100's takes tens of minutes on one core) continues from
+    # its last saved state when the cell is asked for again.
+    state = dataset.parent / PRETRAIN_STATE
     try:
-        checkpoint = base_policy.pretrain(data, metadata, act,
-                                          progress=lambda iteration, loss: bar.update(1))
+        checkpoint = base_policy.pretrain(
+            data, metadata, act, state_file=state,
+            progress=lambda iteration, loss: bar.update(iteration + 1 - bar.n))
     finally:
         torch.set_num_threads(before)
         bar.close()
-    return base_policy.save_checkpoint(path, checkpoint)
+    saved = base_policy.save_checkpoint(path, checkpoint)
+    state.unlink(missing_ok=True)
+    return saved
 
 
 def demo_dataset(config: TrainConfig, *, progress: bool = True) -> pathlib.Path:

@@ -65,16 +65,47 @@ def _model(config: ACTConfig, observation_dim: int, action_dim: int) -> ACTModel
                     latent_dim=config.latent_dim, dropout=config.dropout)
 
 
+SAVE_EVERY = 250  # pretraining iterations between two saves of its resumable state
+
+
+def _pretraining_key(config: ACTConfig, observation: torch.Tensor, action: torch.Tensor,
+                     episode: torch.Tensor) -> dict:
+    """What a pretraining's weights depend on: a resumable state saved under another key
+    would not continue the same pretraining."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for tensor in (observation, action, episode):
+        digest.update(tensor.contiguous().numpy().tobytes())
+    return {"config": dataclasses.asdict(config), "data": digest.hexdigest(),
+            "torch_threads": torch.get_num_threads(), "cpu": reshil.cpu_features(),
+            "libraries": reshil.library_versions()}
+
+
 def pretrain(data: TensorDictBase, metadata: dict, config: ACTConfig = ACTConfig(), *,
-             progress: Callable[[int, float], None] | None = None) -> dict:
-    """Trains ACT on a demonstration dataset (``reshil.demos``); returns the checkpoint."""
+             progress: Callable[[int, float], None] | None = None,
+             state_file: str | pathlib.Path | None = None,
+             save_every: int = SAVE_EVERY) -> dict:
+    """Trains ACT on a demonstration dataset (``reshil.demos``); returns the checkpoint.
+
+    With ``state_file``, the pretraining's state (weights, AdamW's moments, both random
+    generators, the iteration) is written there atomically every ``save_every`` iterations,
+    and a pretraining that finds one continues from it: stopped and resumed, it gives the
+    weights of one that ran through, to the bit (``tests/test_base_policy.py``). A state
+    from another pretraining (other settings, data, thread count, instruction sets or
+    libraries) is a one-line error. The caller removes the file once it has saved the
+    checkpoint. ``progress(iteration, loss)`` is called after each iteration run here."""
+    if save_every < 1:
+        raise ValueError(f"save_every must be >= 1, got {save_every}")
     torch.manual_seed(config.seed)
     observation = data[keys.OBSERVATION].float()
     action = data[keys.ACTION].float()
+    episode = data["episode"].reshape(-1)
     stats = normalisation(observation, action)
+    key = None if state_file is None else _pretraining_key(config, observation, action, episode)
     observation = (observation - stats["observation_mean"]) / stats["observation_std"]
     chunks = chunk_targets((action - stats["action_mean"]) / stats["action_std"],
-                           data["episode"].reshape(-1), config.chunk_size)
+                           episode, config.chunk_size)
     model = _model(config, observation.shape[-1], action.shape[-1])
     actor = TensorDictModule(model, in_keys=[keys.OBSERVATION, "action_chunk"],
                              out_keys=["action_pred", "mu", "log_var"])
@@ -83,8 +114,20 @@ def pretrain(data: TensorDictBase, metadata: dict, config: ACTConfig = ACTConfig
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr,
                                   weight_decay=config.weight_decay)
     generator = torch.Generator().manual_seed(config.seed)
+    start = 0
+    if state_file is not None and pathlib.Path(state_file).is_file():
+        saved = files.load_weights(state_file, what="ACT pretraining state")
+        if not isinstance(saved, dict) or saved.get("key") != key:
+            raise ValueError(f"{state_file} holds the state of another pretraining (other "
+                             "settings, demonstrations, thread count, instruction sets or "
+                             "libraries); remove it to pretrain from the start")
+        model.load_state_dict(saved["model"])
+        optimizer.load_state_dict(saved["optimizer"])
+        generator.set_state(saved["generator"])
+        torch.set_rng_state(saved["global_generator"])
+        start = int(saved["iteration"])
     model.train()
-    for iteration in range(config.iterations):
+    for iteration in range(start, config.iterations):
         rows = torch.randint(len(observation), (config.batch_size,), generator=generator)
         terms = loss(TensorDict({keys.OBSERVATION: observation[rows],
                                  "action_chunk": chunks[rows]}, batch_size=[len(rows)]))
@@ -93,6 +136,12 @@ def pretrain(data: TensorDictBase, metadata: dict, config: ACTConfig = ACTConfig
         optimizer.step()
         if progress is not None:
             progress(iteration, float(terms["loss_act"].detach()))
+        done = iteration + 1
+        if state_file is not None and done % save_every == 0 and done < config.iterations:
+            files.atomic_torch_save({
+                "key": key, "iteration": done, "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
+                "global_generator": torch.get_rng_state()}, state_file)
     return {"format": CHECKPOINT_FORMAT, "task": metadata["task"],
             "observation_keys": list(metadata["observation_keys"]),
             "observation_dim": int(observation.shape[-1]), "action_dim": int(action.shape[-1]),

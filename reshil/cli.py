@@ -276,6 +276,8 @@ def _cmd_demos_import(args: argparse.Namespace) -> int:
 
 
 def _cmd_pretrain(args: argparse.Namespace) -> int:
+    import pathlib
+
     import torch
     from tqdm import tqdm
 
@@ -283,6 +285,8 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
 
     tasks.check_task_name(args.task)
     files.check_output_file(args.out)  # before minutes of training
+    # the pretraining's resumable state: the same command continues a stopped one from it
+    state = pathlib.Path(f"{args.out}.pretrain-state")
     data, metadata = demos.load_dataset(args.demos)
     if metadata["task"] != args.task:
         raise ValueError(f"{args.demos} holds demonstrations of {metadata['task']!r}, "
@@ -297,14 +301,16 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
         with tqdm(total=config.iterations, desc=f"pretrain ACT on {metadata['episodes']} demos",
                   unit="it", disable=args.quiet, file=sys.stderr) as bar:
             def progress(iteration: int, loss: float) -> None:
-                bar.update(1)
+                bar.update(iteration + 1 - bar.n)
                 if iteration % 20 == 0:
                     bar.set_postfix(loss=f"{loss:.3f}")
 
-            checkpoint = base_policy.pretrain(data, metadata, config, progress=progress)
+            checkpoint = base_policy.pretrain(data, metadata, config, progress=progress,
+                                              state_file=state)
     finally:
         torch.set_num_threads(threads)
     path = base_policy.save_checkpoint(args.out, checkpoint)
+    state.unlink(missing_ok=True)
     print(f"wrote {path} (ACT {config.hidden_dim} hidden, chunk {config.chunk_size}, "
           f"{config.iterations} iterations, {metadata['episodes']} demonstrations)")
     return 0
@@ -702,7 +708,10 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
         description="Train TorchRL's ACT (ACTModel + ACTLoss) on a demonstration dataset, "
                     "with observation and action normalisation from the demos and chunked "
                     "targets. The checkpoint holds weights, normalisation and config and "
-                    "loads with torch.load(..., weights_only=True).")
+                    "loads with torch.load(..., weights_only=True). Every 250 iterations the "
+                    "pretraining's state is saved to OUT.pretrain-state: the same command "
+                    "continues a stopped pretraining from it, to the same weights, and the "
+                    "file goes once OUT is written.")
     pretrain_parser.add_argument("--task", required=True, help="task the demos are of")
     pretrain_parser.add_argument("--demos", required=True, help="dataset directory")
     pretrain_parser.add_argument("--out", required=True, help="checkpoint file to write")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -131,6 +132,59 @@ def test_pretrain_and_eval_from_the_command_line(dataset, tmp_path, capsys):
                   "--out", str(out), "--quiet"])
     assert exit_info.value.code == 2
     assert "demonstrations of 'peg_in_hole_easy'" in capsys.readouterr().err
+
+
+class _Stop(Exception):
+    pass
+
+
+def _stop_after(count: int):
+    def progress(iteration: int, loss: float) -> None:
+        if iteration + 1 == count:
+            raise _Stop  # as a kill would, right after the state of `count` was saved
+    return progress
+
+
+def test_a_stopped_pretraining_resumes_to_the_weights_of_one_that_ran_through(dataset,
+                                                                               tmp_path):
+    data, metadata = demos.load_dataset(dataset)
+    config = dataclasses.replace(TINY, iterations=12)
+    through = base_policy.pretrain(data, metadata, config)
+    state = tmp_path / "state.pt"
+    # stopped after iteration 9: the last state saved is the one of iteration 8
+    with pytest.raises(_Stop):
+        base_policy.pretrain(data, metadata, config, state_file=state, save_every=4,
+                             progress=_stop_after(9))
+    assert torch.load(state, weights_only=True)["iteration"] == 8
+    seen = []
+    resumed = base_policy.pretrain(data, metadata, config, state_file=state, save_every=4,
+                                   progress=lambda iteration, loss: seen.append(iteration))
+    assert seen == list(range(8, 12))  # only what was left ran
+    assert through["state_dict"].keys() == resumed["state_dict"].keys()
+    for name, tensor in through["state_dict"].items():
+        assert torch.equal(tensor, resumed["state_dict"][name]), name
+    # another pretraining's state is refused, not continued
+    with pytest.raises(ValueError, match="state of another pretraining"):
+        base_policy.pretrain(data, metadata, dataclasses.replace(config, seed=1),
+                             state_file=state, save_every=4)
+
+
+def test_a_stopped_cli_pretraining_continues_and_its_state_goes(dataset, tmp_path, capsys,
+                                                                monkeypatch):
+    out = tmp_path / "act.pt"
+    argv = ["pretrain", "--task", "peg_in_hole_easy", "--demos", str(dataset), "--out",
+            str(out), "--iterations", "300", "--chunk-size", "4", "--hidden-dim", "32",
+            "--quiet"]
+    pretrain = base_policy.pretrain
+    monkeypatch.setattr(base_policy, "pretrain", lambda *a, **k: pretrain(
+        *a, **{**k, "progress": _stop_after(260)}))
+    with pytest.raises(_Stop):
+        cli.main(argv)
+    state = tmp_path / "act.pt.pretrain-state"
+    assert torch.load(state, weights_only=True)["iteration"] == 250 and not out.exists()
+    monkeypatch.setattr(base_policy, "pretrain", pretrain)
+    assert cli.main(argv) == 0
+    assert out.is_file() and not state.exists()
 
 
 def test_act_config_validates_itself():

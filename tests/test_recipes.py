@@ -245,3 +245,33 @@ def test_a_made_base_is_pretrained_as_configured_and_cached(tmp_path):
     assert made["config"] == dataclasses.asdict(config.pretraining())
     assert made["config"]["iterations"] == 3 and made["config"]["seed"] == 5
     assert common.resolve_base(config, progress=False) == (path, dataset)  # found again
+
+
+def test_a_cached_base_s_stopped_pretraining_continues_when_asked_again(tmp_path,
+                                                                       monkeypatch):
+    import dataclasses
+
+    from reshil import base_policy
+    from reshil_recipes import common
+
+    from conftest import TINY_ACT
+
+    act = dataclasses.replace(TINY_ACT, iterations=base_policy.SAVE_EVERY + 10)
+    pretrain, seen = base_policy.pretrain, []
+
+    def stopped(*args, **kwargs):
+        def progress(iteration, loss):
+            if iteration == base_policy.SAVE_EVERY + 4:
+                raise KeyboardInterrupt  # a stop after the first save
+        return pretrain(*args, **{**kwargs, "progress": progress})
+
+    monkeypatch.setattr(base_policy, "pretrain", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        common.base_checkpoint("peg_in_hole_easy", 2, tmp_path, act, progress=False)
+    cell = common.cache_cell(tmp_path, "peg_in_hole_easy", 2, act.seed)
+    assert (cell / common.PRETRAIN_STATE).is_file() and not (cell / "act.pt").exists()
+    monkeypatch.setattr(base_policy, "pretrain", lambda *args, **kwargs: pretrain(
+        *args, **{**kwargs, "progress": lambda iteration, loss: seen.append(iteration)}))
+    path = common.base_checkpoint("peg_in_hole_easy", 2, tmp_path, act, progress=False)
+    assert path == cell / "act.pt" and not (cell / common.PRETRAIN_STATE).exists()
+    assert seen == list(range(base_policy.SAVE_EVERY, act.iterations))  # only the rest ran
