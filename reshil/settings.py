@@ -113,9 +113,9 @@ class BaseConfig:
 class ACTConfig:
     """ACT's size and pretraining (TorchRL's ``ACTModel`` and ``ACTLoss``).
 
-    The defaults are the small ACT measured here at ~1 ms per inference step and ~140 ms
-    per batch-64 iteration on one core (the class defaults, 10.6M parameters, cost ~990
-    ms)."""
+    The defaults are a small ACT (0.95M parameters; ACTModel's own defaults have 10.6M):
+    0.17 s per batch-64 pretraining iteration on one thread here (docs/results.md:
+    Pretraining beside another process)."""
 
     chunk_size: int = field(16, "actions per prediction (2.3 s at 7 Hz)", "positive")
     hidden_dim: int = field(128, "transformer width", "positive")
