@@ -211,22 +211,24 @@ def run_grid(runs: list[Run], out: pathlib.Path, overrides: list[str], *, worker
     return results
 
 
-def _progress(run_dir: pathlib.Path) -> tuple[int, dict[str, float]]:
-    """The transitions a run folder's metrics reached (0: none yet), and its training's
+def _progress(run_dir: pathlib.Path) -> tuple[int, dict[str, float], float | None]:
+    """The transitions a run folder's metrics reached (0: none yet), its training's
     seconds per transition so far (timing.json): ``cpu`` where it counted its CPU
-    seconds, ``wall`` where it has a wall clock."""
+    seconds, ``wall`` where it has a wall clock; and its CPU seconds (None: not counted)."""
     rows = RunFolder(run_dir).read_metrics()
     path = run_dir / "timing.json"
     timing = files.read_json(path, what="the run's timing") if path.is_file() else {}
     transitions = timing.get("transitions") or 0
     rates = {kind: timing[f"{kind}_s"] / transitions for kind in ("cpu", "wall")
              if transitions > 0 and timing.get(f"{kind}_s") is not None}
-    return (rows[-1]["transitions"] if rows else 0), rates
+    return (rows[-1]["transitions"] if rows else 0), rates, timing.get("cpu_s")
 
 
 def grid_status(runs: list[Run], out: pathlib.Path, budgets: dict[str, int]) -> str:
     """What ``run_grid`` would still run, per task and method, as a markdown table: seeds
-    finished, stopped (with how far they got) and not started, and the CPU minutes left.
+    finished, stopped (with how far they got) and not started, the CPU minutes its runs
+    have spent (timing.json's ``cpu_s``; ``+``: some ran before it was counted, or have no
+    timing) and the CPU minutes left.
 
     The estimate is the transitions left times a median of seconds per transition of the
     grid's runs (timing.json), the first of: the same task and method's CPU seconds
@@ -237,24 +239,31 @@ def grid_status(runs: list[Run], out: pathlib.Path, budgets: dict[str, int]) -> 
     rates: dict[tuple[str, str, str], list[float]] = {}
     cells: dict[tuple[str, str], dict] = {}
     for run in runs:
-        reached, measured = _progress(run.folder(out))
+        reached, measured, cpu = _progress(run.folder(out))
         for kind, rate in measured.items():
             rates.setdefault((kind, run.task, run.method), []).append(rate)
             rates.setdefault((kind, "*", run.method), []).append(rate)
         budget = budgets.get(run.task) or TrainConfig(task=run.task).budget_transitions()
         state = status(run.folder(out), budgets.get(run.task))
-        cell = cells.setdefault((run.task, run.method),
-                                {"done": [], "partial": [], "missing": [], "left": 0})
+        cell = cells.setdefault((run.task, run.method), {
+            "done": [], "partial": [], "missing": [], "left": 0, "spent": 0.0,
+            "uncounted": False})
         cell[state].append(f"s{run.seed}" + (f" ({reached / TRANSITIONS_PER_MINUTE:g} min)"
                                              if state == "partial" and reached else ""))
         if state != "done":
             cell["left"] += budget - (reached if state == "partial" else 0)
-    lines = ["| task | method | finished | stopped (reached) | not started | CPU minutes left |",
-             "|---|---|---|---|---|---|"]
+        if state != "missing" and run.method not in FROZEN:
+            cell["spent"] += (cpu or 0.0) / 60
+            cell["uncounted"] |= cpu is None
+    lines = ["| task | method | finished | stopped (reached) | not started | CPU minutes spent "
+             "| CPU minutes left |", "|---|---|---|---|---|---|---|"]
     total, unknown = 0.0, 0
     for (task, method), cell in cells.items():
         sources = [(kind, where) for kind in ("cpu", "wall") for where in (task, "*")
                    if (kind, where, method) in rates]
+        ran = cell["done"] or cell["partial"]
+        spent = ("-" if method in FROZEN or not ran else
+                 f"{cell['spent']:.0f}" + ("+" if cell["uncounted"] else ""))
         if not cell["left"]:
             estimate = "0"
         elif method in FROZEN or not sources:
@@ -267,7 +276,8 @@ def grid_status(runs: list[Run], out: pathlib.Path, budgets: dict[str, int]) -> 
                 ("*" if where == "*" else "")
         lines.append(f"| {task} | {method} | {', '.join(cell['done']) or '-'} | "
                      f"{', '.join(cell['partial']) or '-'} | "
-                     f"{', '.join(cell['missing']) or '-'} | {estimate} |")
+                     f"{', '.join(cell['missing']) or '-'} | "
+                     f"{spent} | {estimate} |")
     lines.append(f"\nAbout {total / 60:.1f} CPU hours left, estimated as above (one run per "
                  "core: divide by --workers for the wall time)" +
                  (f", plus {unknown} cell(s) of unknown cost (?)" if unknown else "") + ".")

@@ -206,16 +206,17 @@ def test_the_status_says_what_is_left_and_its_cpu_minutes(tmp_path, capsys):
         for line in paper_tables.grid_status(runs, tmp_path, budgets).splitlines()
         if line.startswith(("| peg", "| vent")))}
     # easy Res-HIL: 6,720 + 8,400 transitions left at 0.1 s = 25.2 minutes
-    assert rows[easy, "res_hil"] == ["s0", "s1 (4 min)", "s2", "25"]
+    # (spent: seed 0's 14 CPU minutes; seed 1 has no timing.json: "+")
+    assert rows[easy, "res_hil"] == ["s0", "s1 (4 min)", "s2", "14+", "25"]
     # easy HIL-SERL: 2 x 8,400 at 0.2 s from a wall clock, an upper bound
-    assert rows[easy, "hil_serl"] == ["s0", "-", "s1, s2", "<= 56"]
+    assert rows[easy, "hil_serl"] == ["s0", "-", "s1, s2", "0+", "<= 56"]
     # the vent, nothing run: the same methods' rates on the easy task, 3 x 18,900
-    assert rows[vent, "res_hil"] == ["-", "-", "s0, s1, s2", "94*"]
-    assert rows[vent, "hil_serl"] == ["-", "-", "s0, s1, s2", "<= 189*"]
-    assert rows[vent, "act"] == ["-", "-", "s0, s1, s2", "?"]  # its cost is the base's
+    assert rows[vent, "res_hil"] == ["-", "-", "s0, s1, s2", "-", "94*"]
+    assert rows[vent, "hil_serl"] == ["-", "-", "s0, s1, s2", "-", "<= 189*"]
+    assert rows[vent, "act"] == ["-", "-", "s0, s1, s2", "-", "?"]  # its cost is the base's
     assert paper_tables.main(["--grid", "methods", "--tasks", easy, "--methods", "res_hil",
                               "--out", str(tmp_path), "--status"]) == 0
-    assert "| peg_in_hole_easy | res_hil | s0 | s1 (4 min) | s2 | 25 |" in \
+    assert "| peg_in_hole_easy | res_hil | s0 | s1 (4 min) | s2 | 14+ | 25 |" in \
         capsys.readouterr().out
 
 
