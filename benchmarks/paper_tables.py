@@ -228,7 +228,7 @@ def grid_status(runs: list[Run], out: pathlib.Path, budgets: dict[str, int]) -> 
     """What ``run_grid`` would still run, per task and method, as a markdown table: seeds
     finished, stopped (with how far they got) and not started, the CPU minutes its runs
     have spent (timing.json's ``cpu_s``; ``+``: some ran before it was counted, or have no
-    timing) and the CPU minutes left.
+    timing; ``?``: none counted) and the CPU minutes left.
 
     The estimate is the transitions left times a median of seconds per transition of the
     grid's runs (timing.json), the first of: the same task and method's CPU seconds
@@ -263,6 +263,7 @@ def grid_status(runs: list[Run], out: pathlib.Path, budgets: dict[str, int]) -> 
                    if (kind, where, method) in rates]
         ran = cell["done"] or cell["partial"]
         spent = ("-" if method in FROZEN or not ran else
+                 "?" if cell["uncounted"] and not cell["spent"] else
                  f"{cell['spent']:.0f}" + ("+" if cell["uncounted"] else ""))
         if not cell["left"]:
             estimate = "0"

@@ -209,7 +209,7 @@ def test_the_status_says_what_is_left_and_its_cpu_minutes(tmp_path, capsys):
     # (spent: seed 0's 14 CPU minutes; seed 1 has no timing.json: "+")
     assert rows[easy, "res_hil"] == ["s0", "s1 (4 min)", "s2", "14+", "25"]
     # easy HIL-SERL: 2 x 8,400 at 0.2 s from a wall clock, an upper bound
-    assert rows[easy, "hil_serl"] == ["s0", "-", "s1, s2", "0+", "<= 56"]
+    assert rows[easy, "hil_serl"] == ["s0", "-", "s1, s2", "?", "<= 56"]
     # the vent, nothing run: the same methods' rates on the easy task, 3 x 18,900
     assert rows[vent, "res_hil"] == ["-", "-", "s0, s1, s2", "-", "94*"]
     assert rows[vent, "hil_serl"] == ["-", "-", "s0, s1, s2", "-", "<= 189*"]
