@@ -430,15 +430,17 @@ def spread_curve(runs: list[list[dict]], column: str
     return curve
 
 
-def _number(value: float | None, *, percent: bool) -> str:
-    return "-" if value is None else f"{100 * value:.0f}" if percent else f"{value:.2f}"
+def _number(value: float | None, *, percent: bool, decimals: int = 2) -> str:
+    return ("-" if value is None else f"{100 * value:.0f}" if percent else
+            f"{value:,.{decimals}f}")
 
 
-def _cell(values: dict[int, float | None], *, percent: bool, paper=None) -> str:
+def _cell(values: dict[int, float | None], *, percent: bool, paper=None,
+          decimals: int = 2) -> str:
     """The mean over the seeds that have a value, then each seed's value ("-": none, e.g.
     a cycle time with no success), then the paper's."""
     def show(value):
-        return _number(value, percent=percent)
+        return _number(value, percent=percent, decimals=decimals)
 
     present = [v for v in values.values() if v is not None]
     shown = show(statistics.mean(present)) if present else "-"
@@ -451,7 +453,7 @@ def _cell(values: dict[int, float | None], *, percent: bool, paper=None) -> str:
 
 
 def _table(title: str, tasks: list[str], methods: list[str], value, paper_key: str | None,
-           *, percent: bool = True, average: bool = False) -> str:
+           *, percent: bool = True, average: bool = False, decimals: int = 2) -> str:
     """One markdown table, a row per method and a column per task. ``average`` adds the
     mean over the tasks of the per-task means, for a method with a value on every task
     (the paper's five-task average beside it when all five are shown)."""
@@ -464,15 +466,15 @@ def _table(title: str, tasks: list[str], methods: list[str], value, paper_key: s
         for task in tasks:
             values = value(task, method)
             paper = PAPER.get(paper_key, {}).get(method, {}).get(task) if paper_key else None
-            cells.append(_cell(values, percent=percent, paper=paper) if values is not None
-                         else "not run")
+            cells.append(_cell(values, percent=percent, paper=paper, decimals=decimals)
+                         if values is not None else "not run")
             present = [v for v in (values or {}).values() if v is not None]
             means.append(statistics.mean(present) if present else None)
         if average:
             paper = (PAPER.get(f"{paper_key}_average", {}).get(method)
                      if set(tasks) == set(_TASKS) else None)
             average_cell = _number(None if None in means else statistics.mean(means),
-                                   percent=percent)
+                                   percent=percent, decimals=decimals)
             cells.append(average_cell + ("" if paper is None else f" [paper {paper}]"))
         lines.append(f"| {LABELS.get(method, method)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -490,6 +492,31 @@ def _at_10(rows: list[dict]) -> float | None:
     return None if row is None else row["success_rate"]
 
 
+def _human(row: dict) -> float | None:
+    """The human transitions up to ``row``, from its ratio over the run."""
+    ratio = row.get("intervention_ratio")
+    return None if ratio is None else ratio * row["transitions"]
+
+
+def _ratio_first_2(rows: list[dict]) -> float | None:
+    """The intervention ratio over the first 2 simulated minutes (the row there)."""
+    row = at_minutes(rows, 2.0)
+    return None if row is None else row.get("intervention_ratio")
+
+
+def _ratio_last_2(rows: list[dict]) -> float | None:
+    """The intervention ratio from the last row at least 2 simulated minutes before the
+    last to the last: the last 2 minutes where an evaluation fell then (a 20-minute run:
+    18-20), else a little more (a 45-minute run, its rows at 42, 44 and 45: 42-45)."""
+    last = rows[-1]
+    start = [row for row in rows
+             if row["transitions"] <= last["transitions"] - 2 * TRANSITIONS_PER_MINUTE]
+    if not start or _human(last) is None or _human(start[-1]) is None:
+        return None
+    return ((_human(last) - _human(start[-1]))
+            / (last["transitions"] - start[-1]["transitions"]))
+
+
 def tables(data: dict[tuple[str, str], Runs], tasks: list[str], methods: list[str]) -> str:
     """The paper's tables as markdown: mean over seeds, each seed's value, the paper's in
     brackets."""
@@ -505,6 +532,9 @@ def tables(data: dict[tuple[str, str], Runs], tasks: list[str], methods: list[st
     def cycle(task, method):
         return _per_seed(data, task, method, lambda rows: rows[-1]["mean_cycle_time_s"])
 
+    def ratio(select):
+        return lambda task, method: _per_seed(data, task, method, select)
+
     trained = [m for m in methods if m not in FROZEN]
     parts = [
         _table("Success after 10 simulated minutes (%)", tasks, trained, success_10,
@@ -513,6 +543,17 @@ def tables(data: dict[tuple[str, str], Runs], tasks: list[str], methods: list[st
                success_final, "final"),
         _table("Cycle time of successful episodes (s), final evaluation", tasks, methods,
                cycle, "cycle", percent=False, average=True),
+        _table("Intervention ratio over the run (the operator's share of the collected "
+               "transitions)", tasks, trained,
+               ratio(lambda rows: rows[-1].get("intervention_ratio")), None, percent=False,
+               decimals=3),
+        _table("Intervention ratio in the first 2 simulated minutes", tasks, trained,
+               ratio(_ratio_first_2), None, percent=False, decimals=3),
+        _table("Intervention ratio in the last 2 simulated minutes (on a 45-minute run, "
+               "whose last evaluations fall at 42, 44 and 45, the last 3: 42-45)", tasks,
+               trained, ratio(_ratio_last_2), None, percent=False, decimals=3),
+        _table("Human transitions over the run (cumulative)", tasks, trained,
+               ratio(lambda rows: _human(rows[-1])), None, percent=False, decimals=0),
     ]
     lenient = [task for task in tasks if task == "vent_insertion"]
     if lenient:  # "-": a run from before the metric existed, without a final-eval.json

@@ -220,6 +220,46 @@ def test_the_status_says_what_is_left_and_its_cpu_minutes(tmp_path, capsys):
         capsys.readouterr().out
 
 
+def test_the_intervention_tables_read_the_first_and_last_2_minutes(tmp_path):
+    easy, vent = "peg_in_hole_easy", "vent_insertion"
+
+    def run(task, seed, minutes, humans):
+        """A finished run: a row every 2 minutes (and at the budget), its ratio over the
+        run from ``humans``, the human transitions up to each row."""
+        folder = RunFolder(paper_tables.Run(task, "res_hil", seed).folder(tmp_path))
+        folder.write_config("res_hil", TrainConfig(task=task, seed=seed,
+                                                   budget_minutes=minutes), {})
+        points = sorted({*range(0, int(minutes) + 1, 2), minutes})
+        folder.write_metrics([{"transitions": 420 * m, "simulated_minutes": float(m),
+                               "success_rate": 0.5,
+                               "intervention_ratio": humans(420 * m) / (420 * m) if m else None}
+                              for m in points])
+
+    # easy: 420 human transitions in the first 2 minutes, 2,000 by 18, 2,100 by 20
+    run(easy, 0, 20, lambda t: {840: 420, 7560: 2000, 8400: 2100}.get(t, t // 4))
+    # the vent: 5,000 by 42 minutes, 5,300 by 45 (no row at 43: the last 3 minutes)
+    run(vent, 0, 45, lambda t: {17640: 5000, 18900: 5300}.get(t, t // 4))
+    data = paper_tables.load(tmp_path, [easy, vent], ["res_hil"], [0])
+    text = paper_tables.tables(data, [easy, vent], ["res_hil"])
+    rows, title = {}, None
+    for line in text.splitlines():
+        title = line if line.startswith("**") else title
+        if line.startswith("| Res-HIL"):
+            rows[title] = line
+
+    def row(start):
+        return next(line for title, line in rows.items() if title.startswith(start))
+
+    assert row("**Intervention ratio over the run") == \
+        "| Res-HIL | 0.250 (s0 0.250) | 0.280 (s0 0.280) |"  # 2,100 / 8,400; 5,300 / 18,900
+    assert row("**Intervention ratio in the first 2") == \
+        "| Res-HIL | 0.500 (s0 0.500) | 0.250 (s0 0.250) |"
+    # 100 / 840 over 18-20; 300 / 1,260 over 42-45
+    assert row("**Intervention ratio in the last 2") == \
+        "| Res-HIL | 0.119 (s0 0.119) | 0.238 (s0 0.238) |"
+    assert row("**Human transitions") == "| Res-HIL | 2,100 (s0 2,100) | 5,300 (s0 5,300) |"
+
+
 def test_the_paper_s_five_task_average_is_the_mean_of_its_row():
     for method, average in paper_tables.PAPER["cycle_average"].items():
         row = paper_tables.PAPER["cycle"][method]
