@@ -12,8 +12,9 @@ Targets, read from the simulator at each probed moment:
   (vent: grasp offset along the lid and its tilt); ``plug grasp`` (cable: the plug's
   offset in the fingers); ``post offset`` (cable_3cam: the post minus the TCP).
 
-Three inputs are probed, each a ridge regression on standardised inputs (its penalty
-chosen on a held-out fifth of the fitting moments): proprioception alone (what the
+Three inputs are probed, each a ridge regression on inputs standardised as the
+policies' are (the std floored at ``reshil.base_policy.STD_FLOOR``; its penalty chosen on a
+held-out fifth of the fitting moments): proprioception alone (what the
 features must add to), proprioception with the encoder's features of every camera (the
 pixel observation), and the same with an untrained ResNet-10 (what pretraining adds).
 Moments: every ``--every``-th step of the scripted demonstrator's episodes (human-like).
@@ -30,6 +31,7 @@ import torch
 
 import reshil_envs  # before dm_control: sets MUJOCO_GL
 from reshil import tasks
+from reshil.base_policy import STD_FLOOR
 from reshil.config import TrainConfig
 from reshil.encoder import ResNetEncoder, load_encoder
 
@@ -84,8 +86,14 @@ def encode(encoder, images: list[np.ndarray]) -> np.ndarray:
 
 def ridge_r2(x_fit, y_fit, x_test, y_test) -> float:
     """R^2 on the test moments (mean over the target's dimensions) of a ridge fit whose
-    penalty is chosen on the last fifth of the fitting moments."""
-    mean, std = x_fit.mean(0), x_fit.std(0) + 1e-8
+    penalty is chosen on the last fifth of the fitting moments.
+
+    The inputs are standardised as the policies standardise theirs: by the fitting
+    moments' mean and std, the std floored at ``STD_FLOOR``. (Without the floor, a feature
+    that is all but dead on the fitting moments, std 1e-5, and fires on a test moment
+    stands thousands of stds out there, and one such input ruins a fit that is otherwise
+    good: the kept default encoder on peg_in_hole_hard, docs/results.md.)"""
+    mean, std = x_fit.mean(0), np.maximum(x_fit.std(0), STD_FLOOR)
     x_fit, x_test = (x_fit - mean) / std, (x_test - mean) / std
     y_mean = y_fit.mean(0)
 
@@ -104,6 +112,18 @@ def ridge_r2(x_fit, y_fit, x_test, y_test) -> float:
     return r2(x_test, y_test, fit(x_fit, y_fit, best))
 
 
+def quiet_features(x_fit: np.ndarray, x_test: np.ndarray) -> dict:
+    """The inputs that all but never vary on the fitting moments (std below
+    ``STD_FLOOR``, where the policies' normalisation floors it), and how far out the
+    test moments take them: their largest value in floored stds. A policy normalised on
+    demonstrations meets such an input as far out of its data."""
+    mean, std = x_fit.mean(0), x_fit.std(0)
+    quiet = std < STD_FLOOR
+    far = np.abs(x_test[:, quiet] - mean[quiet]) / STD_FLOOR
+    return {"count": int(quiet.sum()), "max_test_stds": float(far.max()) if quiet.any() else 0.0,
+            "test_moments_beyond_10": float((far > 10).any(1).mean()) if quiet.any() else 0.0}
+
+
 def probe(task: str, encoders: dict, args) -> dict:
     env = tasks.load(task)
     fit_rows = moments(task, tasks.demonstration_configs(env, PROBE_SEED), args.fit_episodes,
@@ -117,7 +137,9 @@ def probe(task: str, encoders: dict, args) -> dict:
             np.hstack([inputs["proprioception"][0], encode(encoder, fit_rows["images"])]),
             np.hstack([inputs["proprioception"][1], encode(encoder, test_rows["images"])]))
     result = {"task": task, "fit_moments": len(fit_rows["proprio"]),
-              "test_moments": len(test_rows["proprio"]), "r2": {}}
+              "test_moments": len(test_rows["proprio"]), "r2": {},
+              "quiet_features": {name: quiet_features(x_fit, x_test)
+                                 for name, (x_fit, x_test) in inputs.items()}}
     for target in test_rows["targets"][0]:
         y_fit = np.stack([t[target] for t in fit_rows["targets"]])
         y_test = np.stack([t[target] for t in test_rows["targets"]])
@@ -165,6 +187,13 @@ def main() -> None:
         for target, scores in r["r2"].items():
             print(f"| {r['task']} | {target} | "
                   + " | ".join(f"{scores[c]:.2f}" for c in columns) + " |")
+    print(f"\n| task | input | inputs with fitting std < {STD_FLOOR:g} | their largest "
+          "test value (floored stds) | test moments with one beyond 10 |")
+    print("|---|---|---|---|---|")
+    for r in results:
+        for name, quiet in r["quiet_features"].items():
+            print(f"| {r['task']} | {name} | {quiet['count']} | {quiet['max_test_stds']:.0f} | "
+                  f"{quiet['test_moments_beyond_10']:.0%} |")
     print(f"\nmoments: fit {results[0]['fit_moments']}, test {results[0]['test_moments']} "
           f"({results[0]['task']}); probes fitted on demonstration configurations "
           f"(seed {PROBE_SEED}), scored on evaluation configurations (seed 0)")
