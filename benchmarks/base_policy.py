@@ -65,10 +65,9 @@ def run_one(task: str, n_demos: int, seed: int, out: pathlib.Path, iterations: i
     if not checkpoint_path.is_file():
         data, metadata = demos.load_dataset(dataset)
         config = base_policy.ACTConfig(iterations=iterations, seed=seed)
-        state = cell / PRETRAIN_STATE  # a stopped grid's pretraining continues from it
-        base_policy.save_checkpoint(checkpoint_path, base_policy.pretrain(
-            data, metadata, config, state_file=state))
-        state.unlink(missing_ok=True)
+        # a stopped grid's pretraining continues from its state
+        base_policy.pretrain_to(checkpoint_path, data, metadata, config,
+                                state_file=cell / PRETRAIN_STATE)
     trained = time.perf_counter()
     summary = task_tools.evaluate(task, f"base:{checkpoint_path}", episodes=episodes, seed=0,
                                   encoder=encoder)

@@ -144,17 +144,13 @@ def base_checkpoint(task: str, n_demos: int, cache: str | pathlib.Path, act: ACT
     torch.set_num_threads(threads)
     # A stopped pretraining (ACT-100's takes tens of minutes on one core) continues from
     # its last saved state when the cell is asked for again.
-    state = dataset.parent / PRETRAIN_STATE
     try:
-        checkpoint = base_policy.pretrain(
-            data, metadata, act, state_file=state,
+        return base_policy.pretrain_to(
+            path, data, metadata, act, state_file=dataset.parent / PRETRAIN_STATE,
             progress=lambda iteration, loss: bar.update(iteration + 1 - bar.n))
     finally:
         torch.set_num_threads(before)
         bar.close()
-    saved = base_policy.save_checkpoint(path, checkpoint)
-    state.unlink(missing_ok=True)
-    return saved
 
 
 def demo_dataset(config: TrainConfig, *, progress: bool = True) -> pathlib.Path:

@@ -94,7 +94,7 @@ def pretrain(data: TensorDictBase, metadata: dict, config: ACTConfig = ACTConfig
     weights of one that ran through, to the bit (``tests/test_base_policy.py``). A state
     from another pretraining (other settings, data, thread count, instruction sets or
     libraries) is a one-line error. The caller removes the file once it has saved the
-    checkpoint. ``progress(iteration, loss)`` is called after each iteration run here."""
+    checkpoint (``pretrain_to`` does both). ``progress(iteration, loss)`` is called after each iteration run here."""
     if save_every < 1:
         raise ValueError(f"save_every must be >= 1, got {save_every}")
     torch.manual_seed(config.seed)
@@ -162,6 +162,18 @@ def save_checkpoint(path: str | pathlib.Path, checkpoint: dict) -> pathlib.Path:
         raise IsADirectoryError(f"cannot write the checkpoint to {path}: it is a folder")
     path.parent.mkdir(parents=True, exist_ok=True)
     return files.atomic_torch_save(checkpoint, path)
+
+
+def pretrain_to(path: str | pathlib.Path, data: TensorDictBase, metadata: dict,
+                config: ACTConfig = ACTConfig(), *, state_file: str | pathlib.Path,
+                progress: Callable[[int, float], None] | None = None) -> pathlib.Path:
+    """``pretrain`` resumably from ``state_file``, then ``save_checkpoint`` at ``path``;
+    the state goes only once the checkpoint is written, so a stop at any moment loses at
+    most ``SAVE_EVERY`` iterations and the same call continues. Returns the path."""
+    saved = save_checkpoint(path, pretrain(data, metadata, config, progress=progress,
+                                           state_file=state_file))
+    pathlib.Path(state_file).unlink(missing_ok=True)
+    return saved
 
 
 CHECKPOINT_KEYS = {"task": str, "observation_keys": list, "observation_dim": int,

@@ -305,12 +305,10 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
                 if iteration % 20 == 0:
                     bar.set_postfix(loss=f"{loss:.3f}")
 
-            checkpoint = base_policy.pretrain(data, metadata, config, progress=progress,
-                                              state_file=state)
+            path = base_policy.pretrain_to(args.out, data, metadata, config,
+                                           progress=progress, state_file=state)
     finally:
         torch.set_num_threads(threads)
-    path = base_policy.save_checkpoint(args.out, checkpoint)
-    state.unlink(missing_ok=True)
     print(f"wrote {path} (ACT {config.hidden_dim} hidden, chunk {config.chunk_size}, "
           f"{config.iterations} iterations, {metadata['episodes']} demonstrations)")
     return 0

@@ -226,3 +226,35 @@ def test_the_act_table_rebuilds_from_the_cells_result_files(tmp_path):
     assert "encoder abc" in text
     assert "| ACT (20 demos) | 17 (s0 12, s1 22; paper 44); 9.00 s | not run |" in text
     assert "| ACT (100 demos) | not run | not run |" in text
+
+
+def test_a_stopped_act_row_cell_continues_and_records_that_it_did(dataset, tmp_path,
+                                                                  monkeypatch):
+    """``benchmarks/base_policy.py``'s cells: a pretraining stopped after a save continues
+    from it when the grid asks for the cell again; the state goes with the checkpoint, and
+    the cell's result says it resumed."""
+    from conftest import load_benchmark
+
+    benchmark = load_benchmark("base_policy")
+    pretrain = base_policy.pretrain
+
+    def tiny(stop_at=None):
+        def progress(iteration, loss):
+            if iteration + 1 == stop_at:
+                raise _Stop
+        return lambda data, metadata, config, **kwargs: pretrain(
+            data, metadata, dataclasses.replace(TINY, iterations=6, seed=config.seed),
+            **{**kwargs, "save_every": 2, "progress": progress})
+
+    monkeypatch.setattr(base_policy, "pretrain", tiny(stop_at=5))
+    with pytest.raises(_Stop):
+        benchmark.run_one("peg_in_hole_easy", 2, 0, tmp_path, iterations=6, episodes=2)
+    (cell,) = (tmp_path / "peg_in_hole_easy").iterdir()
+    state = cell / "pretrain-state.pt"
+    assert torch.load(state, weights_only=True)["iteration"] == 4
+    assert not (cell / "act.pt").exists()
+    monkeypatch.setattr(base_policy, "pretrain", tiny())
+    result = benchmark.run_one("peg_in_hole_easy", 2, 0, tmp_path, iterations=6, episodes=2)
+    assert result["pretrain_resumed"] is True and result["episodes"] == 2
+    assert (cell / "act.pt").is_file() and not state.exists()
+    assert json.loads((cell / "result.json").read_text()) == json.loads(json.dumps(result))
