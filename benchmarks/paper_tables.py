@@ -397,8 +397,17 @@ def observation_modes(out: pathlib.Path, tasks: list[str], methods: list[str],
         config = TrainConfig.from_dict(folder.read_config()["config"])
         modes.add("state" if config.obs == "state" else
                   f"pixels ({config.image_size} px, encoder "
-                  f"{config.encoder.weights or 'default'})")
+                  f"{_encoder_file(config.encoder.weights) or 'default'})")
     return ", ".join(sorted(modes)) or "none finished"
+
+
+def _encoder_file(weights: str) -> str:
+    """A weights file as the repository names it: two grids in two checkouts that read
+    ``/a/results/encoders/E/encoder.pt`` and ``/b/results/encoders/E/encoder.pt`` read
+    the same committed file."""
+    parts = pathlib.PurePath(weights).parts
+    return str(pathlib.PurePath(*parts[parts.index("results"):])) if "results" in parts \
+        else weights
 
 
 def at_minutes(rows: list[dict], minutes: float) -> dict | None:

@@ -416,3 +416,25 @@ def test_tables_only_rebuilds_tables_and_figures_and_a_copy_of_the_figures(tmp_p
         assert (folder / f"{easy}-success_rate.png").is_file()
     assert "figure: " + str(tmp_path / "docs" / f"{easy}-success_rate.png") in \
         capsys.readouterr().out
+
+
+def test_pixel_runs_from_two_checkouts_name_the_same_committed_encoder(tmp_path):
+    import dataclasses
+
+    for seed, root in enumerate(["/work/a", "/work/b"]):
+        run = paper_tables.Run("peg_in_hole_easy", "res_hil", seed)
+        folder = RunFolder(run.folder(tmp_path))
+        config = TrainConfig(task="peg_in_hole_easy", seed=seed, obs="pixels")
+        config = dataclasses.replace(config, encoder=dataclasses.replace(
+            config.encoder, weights=f"{root}/results/encoders/E/encoder.pt"))
+        folder.write_config("res_hil", config, {})
+        folder.write_metrics([{"transitions": 840 * i, "success_rate": 0.5}
+                              for i in range(11)])
+    own = RunFolder(paper_tables.Run("peg_in_hole_easy", "act", 0).folder(tmp_path))
+    own.write_config("act", dataclasses.replace(config, encoder=dataclasses.replace(
+        config.encoder, weights="/home/me/resnet18.pth")), {})
+    own.write_metrics([{"transitions": 840 * i, "success_rate": 0.5} for i in range(11)])
+    assert paper_tables.observation_modes(tmp_path, ["peg_in_hole_easy"], ["res_hil", "act"],
+                                          [0, 1]) == (
+        "pixels (84 px, encoder /home/me/resnet18.pth), "
+        "pixels (84 px, encoder results/encoders/E/encoder.pt)")
