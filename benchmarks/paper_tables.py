@@ -406,8 +406,10 @@ def _encoder_file(weights: str) -> str:
     ``/a/results/encoders/E/encoder.pt`` and ``/b/results/encoders/E/encoder.pt`` read
     the same committed file."""
     parts = pathlib.PurePath(weights).parts
-    return str(pathlib.PurePath(*parts[parts.index("results"):])) if "results" in parts \
-        else weights
+    for at in range(len(parts) - 1):
+        if parts[at:at + 2] == ("results", "encoders"):
+            return str(pathlib.PurePath(*parts[at:]))
+    return weights
 
 
 def at_minutes(rows: list[dict], minutes: float) -> dict | None:

@@ -94,7 +94,8 @@ def pretrain(data: TensorDictBase, metadata: dict, config: ACTConfig = ACTConfig
     weights of one that ran through, to the bit (``tests/test_base_policy.py``). A state
     from another pretraining (other settings, data, thread count, instruction sets or
     libraries) is a one-line error. The caller removes the file once it has saved the
-    checkpoint (``pretrain_to`` does both). ``progress(iteration, loss)`` is called after each iteration run here."""
+    checkpoint (``pretrain_to`` does both). ``progress(iteration, loss)`` is called after
+    each iteration run here."""
     if save_every < 1:
         raise ValueError(f"save_every must be >= 1, got {save_every}")
     torch.manual_seed(config.seed)

@@ -432,9 +432,9 @@ def test_pixel_runs_from_two_checkouts_name_the_same_committed_encoder(tmp_path)
                               for i in range(11)])
     own = RunFolder(paper_tables.Run("peg_in_hole_easy", "act", 0).folder(tmp_path))
     own.write_config("act", dataclasses.replace(config, encoder=dataclasses.replace(
-        config.encoder, weights="/home/me/resnet18.pth")), {})
+        config.encoder, weights="/home/me/results/resnet18.pth")), {})
     own.write_metrics([{"transitions": 840 * i, "success_rate": 0.5} for i in range(11)])
     assert paper_tables.observation_modes(tmp_path, ["peg_in_hole_easy"], ["res_hil", "act"],
                                           [0, 1]) == (
-        "pixels (84 px, encoder /home/me/resnet18.pth), "
+        "pixels (84 px, encoder /home/me/results/resnet18.pth), "
         "pixels (84 px, encoder results/encoders/E/encoder.pt)")
