@@ -5,7 +5,9 @@ The run folder::
     RUN_DIR/config.json        the resolved config, with the recipe's name, the library
                                versions (``reshil.library_versions()``) and where and when
                                it ran: its start's and each resume's commit, UTC time and
-                               machine (``reshil.provenance()``)
+                               machine (``reshil.provenance()``), and its observations
+                               (``demos.observation_facts``: a pixel run's encoder by
+                               its fingerprint)
     RUN_DIR/metrics.csv        one row per evaluation point (METRIC_COLUMNS)
     RUN_DIR/timing.json        where the wall time went: collecting (stepping the env,
                                shaping, storing), updating, evaluating, checkpointing

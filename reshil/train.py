@@ -30,6 +30,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from reshil import files, keys
 from reshil.buffers import PairedReplayBuffer
 from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
+from reshil.demos import observation_facts
+from reshil.encoder import load_encoder
 from reshil.evaluation import evaluate_actor, film_actor
 from reshil.learners import LOSS_TERMS, SACLearner, TD3Learner
 from reshil.report import percent
@@ -266,7 +268,7 @@ def _train(setup: Setup, config: TrainConfig, folder: RunFolder, *, recipe: str,
         _keep_base(setup, folder)  # a folder from before runs kept their base keeps it now
     else:  # a new run, or one stopped before its first checkpoint: from the start
         _keep_base(setup, folder)
-        folder.write_config(recipe, config, {"policy_file": setup.policy_file})
+        folder.write_config(recipe, config, _config_facts(setup, config))
     if logger is not None:
         forget_logged_after(logger, folder.path / "logs", counters.transitions if rows else -1)
         if not rows:  # a new run (or one that never reached its first row): log its config
@@ -450,7 +452,7 @@ def _evaluate_frozen(setup: Setup, config: TrainConfig, folder: RunFolder, *, re
     evaluation is deterministic (fixed configurations, no noise, no operator), so it is
     evaluated once and that result is the row of every evaluation point."""
     _keep_base(setup, folder)
-    folder.write_config(recipe, config, {"policy_file": setup.policy_file})
+    folder.write_config(recipe, config, _config_facts(setup, config))
     result = evaluate_actor(setup)
     every, budget = config.eval_every_transitions(), config.budget_transitions()
     points = sorted({*range(0, budget, every), budget})
@@ -490,6 +492,16 @@ def _start_label(setup: Setup, config: TrainConfig) -> str:
     if setup.policy_file.get("base_checkpoint") and config.networks.zero_init:
         return f"the base alone (ACT-{demos})" if demos else "the base alone"
     return "at the start of training"
+
+
+def _config_facts(setup: Setup, config: TrainConfig) -> dict:
+    """What config.json records besides the config: what ``policy.pt`` holds, and the
+    observations (``demos.observation_facts``). A pixel run's encoder is named by its
+    fingerprint, as the caches name it, so the record holds when its file is replaced."""
+    encoder = setup.base_files.get("encoder")
+    fingerprint = None if encoder is None else load_encoder(encoder).fingerprint()
+    return {"policy_file": setup.policy_file,
+            "observation": observation_facts(config.obs, config.image_size, fingerprint)}
 
 
 def _keep_base(setup: Setup, folder: RunFolder) -> None:

@@ -253,6 +253,9 @@ def test_a_pixel_run_folder_keeps_its_encoder_and_evaluates_from_it(tiny_pixels,
            "--out", str(run_dir))
     kept = run_dir / "base" / "encoder.pt"
     assert kept.read_bytes() == tiny_encoder.read_bytes()
+    recorded = json.loads((run_dir / "config.json").read_text())["observation"]
+    assert recorded == {"obs": "pixels", "image_size": TINY_IMAGE,
+                        "encoder": common.load_encoder(tiny_encoder).fingerprint()}
     code = cli.main(["eval", "--policy", f"run:{run_dir}", "--episodes", "2", "--json",
                      "--quiet"])
     out = capsys.readouterr()

@@ -46,6 +46,7 @@ def test_a_tiny_run_writes_the_run_folder(tiny, tmp_path, capsys):
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["recipe"] == "res_hil" and saved["config"]["budget_transitions_override"] == 60
     assert saved["libraries"] == reshil.library_versions()
+    assert saved["observation"] == {"obs": "state"}
     started = saved["provenance"]["started"]  # where and when it ran, for the tables
     assert started["commit"] == reshil.provenance()["commit"]
     assert started["machine"] == reshil.provenance()["machine"]
