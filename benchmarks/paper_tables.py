@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import dataclasses
+import functools
 import os
 import pathlib
 import statistics
@@ -37,6 +38,7 @@ import time
 
 from reshil import files
 from reshil.config import TRANSITIONS_PER_MINUTE, TrainConfig
+from reshil.encoder import load_encoder
 from reshil.grid import execute
 from reshil.run_folder import RunFolder
 
@@ -55,6 +57,7 @@ FROZEN = ("act", "act_100")  # evaluated, not trained: dashed levels in the figu
 # tables read each task's own budget (reshil.config.paper_budget_minutes).
 ABLATION_MINUTES = 30.0
 BUDGET_KEYS = ("budget_minutes", "budget_transitions_override")
+REPO = pathlib.Path(__file__).resolve().parents[1]  # where a committed encoder file is read
 CONVERGED = 0.95  # "time to convergence": the first evaluation at or above this success
 
 # The paper's numbers (its Tables I-III and the ablation table), percent and seconds.
@@ -391,14 +394,35 @@ def provenance(out: pathlib.Path, tasks: list[str], methods: list[str], seeds: l
 def observation_modes(out: pathlib.Path, tasks: list[str], methods: list[str],
                       seeds: list[int], budgets: dict[str, int] | None = None) -> str:
     """What the finished runs observed, from their config.json: "state", or "pixels
-    (84 px, encoder ...)"; several modes joined if the grid mixes them."""
+    (84 px, encoder FINGERPRINT)"; several modes joined if the grid mixes them."""
     modes = set()
     for *_, folder in finished(out, tasks, methods, seeds, budgets):
-        config = TrainConfig.from_dict(folder.read_config()["config"])
+        saved = folder.read_config()
+        config = TrainConfig.from_dict(saved["config"])
         modes.add("state" if config.obs == "state" else
-                  f"pixels ({config.image_size} px, encoder "
-                  f"{_encoder_file(config.encoder.weights) or 'default'})")
+                  f"pixels ({config.image_size} px, encoder {_encoder_name(saved, config)})")
     return ", ".join(sorted(modes)) or "none finished"
+
+
+def _encoder_name(saved: dict, config: TrainConfig) -> str:
+    """A pixel run's encoder by its fingerprint (what the caches name it by): as its
+    config.json records it, or, for a run from before config.json recorded it, as the
+    weights file it names gives it, read from this checkout's copy of that file. So the
+    runs of one encoder group together whichever way they were recorded. A run whose file
+    is not here is named by the file."""
+    recorded = (saved.get("observation") or {}).get("encoder")
+    if recorded:
+        return recorded
+    if not config.encoder.weights:
+        return "default"
+    named = _encoder_file(config.encoder.weights)
+    here = pathlib.Path(named) if pathlib.Path(named).is_absolute() else REPO / named
+    return _fingerprint_of(here) if here.is_file() else named
+
+
+@functools.cache
+def _fingerprint_of(path: pathlib.Path) -> str:
+    return load_encoder(path).fingerprint()
 
 
 def _encoder_file(weights: str) -> str:

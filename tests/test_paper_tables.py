@@ -418,6 +418,29 @@ def test_tables_only_rebuilds_tables_and_figures_and_a_copy_of_the_figures(tmp_p
         capsys.readouterr().out
 
 
+def test_pixel_runs_name_their_encoder_by_fingerprint_recorded_or_not(tmp_path,
+                                                                      tiny_encoder):
+    """A run whose config.json records the encoder's fingerprint and an older one that
+    names only its weights file group as one mode when they used the same weights."""
+    import dataclasses
+
+    from reshil.encoder import load_encoder
+
+    fingerprint = load_encoder(tiny_encoder).fingerprint()
+    config = TrainConfig(task="peg_in_hole_easy", obs="pixels")
+    config = dataclasses.replace(config, encoder=dataclasses.replace(
+        config.encoder, weights=str(tiny_encoder)))
+    for seed, facts in enumerate([{"observation": {"obs": "pixels", "image_size": 84,
+                                                   "encoder": fingerprint}}, {}]):
+        folder = RunFolder(paper_tables.Run("peg_in_hole_easy", "res_hil", seed
+                                            ).folder(tmp_path))
+        folder.write_config("res_hil", dataclasses.replace(config, seed=seed), facts)
+        folder.write_metrics([{"transitions": 840 * i, "success_rate": 0.5}
+                              for i in range(11)])
+    assert paper_tables.observation_modes(tmp_path, ["peg_in_hole_easy"], ["res_hil"],
+                                          [0, 1]) == f"pixels (84 px, encoder {fingerprint})"
+
+
 def test_pixel_runs_from_two_checkouts_name_the_same_committed_encoder(tmp_path):
     import dataclasses
 
