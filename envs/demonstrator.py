@@ -22,26 +22,43 @@ import dataclasses
 import numpy as np
 
 from .experts import make_expert
+from .settings import check_finite_non_negative, setting
 
 
 @dataclasses.dataclass(frozen=True)
 class DemonstratorSettings:
-    """Human-like variability (normalised action units unless a unit is named)."""
+    """The scripted demonstrator's human-like variability, in the demonstrations a made
+    base policy learns from (normalised action units unless a unit is named)."""
 
-    speed_range: tuple[float, float] = (0.5, 1.0)  # per episode: scales the motion
-    gain_range: tuple[float, float] = (0.5, 0.9)  # per episode: fraction of error corrected
-    jitter: float = 0.06  # std of white noise per step
-    drift: float = 0.08  # std of the slowly varying part of the hand noise
-    drift_correlation: float = 0.85  # per step (7 Hz): ~1 s memory
-    hesitation_probability: float = 0.03  # per step, start a pause
-    hesitation_steps: tuple[int, int] = (1, 4)  # inclusive
-    detour_m: tuple[float, float] = (0.01, 0.03)  # lateral offset of the via point
-    aim_error_m: float = 0.0015  # std of the per-episode error in the hole's position
-    contact_force_n: float = 3.0  # force at which the person feels contact and corrects
-    fine_motion_m: float = 0.03  # within this of the hole the hand steadies ...
-    fine_motion_noise: float = 0.25  # ... down to this fraction of its noise
+    speed_range: tuple[float, float] = setting(
+        (0.5, 1.0), "per episode, a speed in this range scales the motion")
+    gain_range: tuple[float, float] = setting(
+        (0.5, 0.9), "per episode, the fraction of the error corrected per step")
+    jitter: float = setting(0.06, "std of the hand's white noise per step")
+    drift: float = setting(0.08, "std of the slowly varying part of the hand's noise")
+    drift_correlation: float = setting(
+        0.85, "the drift's correlation from one step to the next (0.85 at 7 Hz: about 1 s "
+              "of memory), in [0, 1)")
+    hesitation_probability: float = setting(
+        0.03, "per step, the chance that a pause starts, in [0, 1]")
+    hesitation_steps: tuple[int, int] = setting(
+        (1, 4), "a pause's length, drawn in [low, high] steps")
+    detour_m: tuple[float, float] = setting(
+        (0.01, 0.03), "the lateral offset of the via point the approach passes, drawn in "
+                      "[low, high]")
+    aim_error_m: float = setting(
+        0.0015, "std of the per-episode error in where the person thinks the hole is")
+    contact_force_n: float = setting(
+        3.0, "force at which the person feels contact and corrects the aim")
+    fine_motion_m: float = setting(
+        0.03, "within this of the hole the hand steadies ...")
+    fine_motion_noise: float = setting(0.25, "... down to this fraction of its noise")
 
     def __post_init__(self) -> None:
+        check_finite_non_negative(self)
+        if self.fine_motion_m <= 0 or self.fine_motion_noise > 1:
+            raise ValueError(f"fine_motion_m must be > 0 and fine_motion_noise <= 1, got "
+                             f"{self.fine_motion_m} and {self.fine_motion_noise}")
         for name in ("speed_range", "gain_range", "hesitation_steps", "detour_m"):
             low, high = getattr(self, name)
             if not 0 <= low <= high:

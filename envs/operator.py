@@ -30,13 +30,8 @@ from . import geometry
 from .experts import make_expert
 from .cable import CableRouting
 from .peg_in_hole import PegInHole
+from .settings import check_finite_non_negative, setting
 from .vent import LID_HALF_LENGTH_M, OPENING_HALF_M, PANEL_THICKNESS_M, VentInsertion
-
-
-def _setting(default, doc: str):
-    """A setting with its help text (``reshil train --help`` lists it as
-    ``sim_operator.NAME``)."""
-    return dataclasses.field(default=default, metadata={"doc": doc})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,48 +39,44 @@ class OperatorSettings:
     """The simulated operator's intervention rule: thresholds, reaction and hand (units in
     the names)."""
 
-    force_warning_n: float = _setting(
+    force_warning_n: float = setting(
         25.0, "force at which a person sees the part strain (half the jam threshold)")
-    near_height_m: float = _setting(
+    near_height_m: float = setting(
         0.012, "tip this close above the entrance counts as at insertion depth")
     # What the chamfer and the compliance absorb. Driven straight in at full speed from
     # 12 mm above the entrance, the peg went in 4/4 times at <= 3 mm off axis for every
     # in-hand tilt up to 8 deg, and at most 1/4 times at 10 deg
     # (benchmarks/operator_tolerance.py); 6 deg keeps a margin to that edge.
-    lateral_tol_m: float = _setting(
+    lateral_tol_m: float = setting(
         0.003, "lateral misalignment a person accepts at insertion depth")
-    angle_tol_deg: float = _setting(
+    angle_tol_deg: float = setting(
         6.0, "tilt a person accepts at insertion depth (8 deg still went in 4/4 times)")
-    region_radius_m: float = _setting(0.06, "task region: tip within this of the hole axis")
-    region_height_m: float = _setting(
+    region_radius_m: float = setting(0.06, "task region: tip within this of the hole axis")
+    region_height_m: float = setting(
         0.11, "task region: tip at most this far above the entrance")
-    departure_m: float = _setting(
+    departure_m: float = setting(
         0.015, "takeover when progress gets this much worse than its best since release")
-    stall_steps: int = _setting(10, "takeover after this many steps without progress "
+    stall_steps: int = setting(10, "takeover after this many steps without progress "
                                     "(1.4 s at 7 Hz)")
-    stall_progress_m: float = _setting(
+    stall_progress_m: float = setting(
         0.005, "the progress measure must shrink this much to count as progress")
-    release_fraction: float = _setting(
+    release_fraction: float = setting(
         0.7, "release once progress is this fraction of its best so far")
-    min_hold_steps: int = _setting(3, "a takeover lasts at least this many steps")
-    reaction_delay_steps: tuple[int, int] = _setting(
+    min_hold_steps: int = setting(3, "a takeover lasts at least this many steps")
+    reaction_delay_steps: tuple[int, int] = setting(
         (1, 3), "reaction delay, drawn per takeover in [low, high] steps (0.14-0.43 s)")
-    action_noise: float = _setting(
+    action_noise: float = setting(
         0.05, "std of the noise on the normalised expert action (0.5 mm)")
-    gain_range: tuple[float, float] = _setting(
+    gain_range: tuple[float, float] = setting(
         (0.7, 1.0), "per takeover, a gain in this range scales the expert action")
-    order_margin_m: float = _setting(
+    order_margin_m: float = setting(
         0.003, "vent: edge B this close above the top face, over the opening, while A is "
                "not in, is about to go in first")
-    through_margin_m: float = _setting(
+    through_margin_m: float = setting(
         0.003, "vent: edge A this close to the panel's underside is being pushed through")
 
     def __post_init__(self) -> None:
-        for field in dataclasses.fields(self):  # distances, forces, angles, counts, gains
-            for value in np.atleast_1d(getattr(self, field.name)):
-                if not np.isfinite(value) or value < 0:
-                    raise ValueError(f"{field.name} must be finite and >= 0, got "
-                                     f"{getattr(self, field.name)!r}")
+        check_finite_non_negative(self)
         low, high = self.reaction_delay_steps
         if not 0 <= low <= high:
             raise ValueError(f"reaction_delay_steps must be 0 <= low <= high, got "

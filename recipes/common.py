@@ -5,19 +5,20 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import pathlib
 import warnings
+from typing import Callable
 
 import torch
 from tensordict import TensorDictBase
-
-from typing import Callable
-
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, TransformedEnv
 
 import reshil
-from reshil import base_policy, demos, keys, tasks
+from reshil_envs import DemonstratorSettings
+from reshil import base_policy, demos, files, keys, tasks
 from reshil.buffers import label_demonstrations
 from reshil.config import CONTROL_HZ, ACTConfig, TrainConfig
 from reshil.realtime import RealTimePacing
@@ -75,32 +76,50 @@ def observation_of(config: TrainConfig, *, progress: bool = True) -> dict:
 # ------------------------------------------------------------------ base and demos
 
 def cache_cell(cache: str | pathlib.Path, task: str, n_demos: int, seed: int,
-               observation: dict | None = None) -> pathlib.Path:
+               observation: dict | None = None,
+               demonstrator: DemonstratorSettings = DemonstratorSettings()) -> pathlib.Path:
     """Where a made base policy lives: ``CACHE/TASK/{n}demos-seed{seed}/{demos,act.pt}``
     for state observations, ``.../{n}demos-seed{seed}-pixels{size}-{encoder}`` for pixel
-    ones (``benchmarks/base_policy.py`` uses the same cells)."""
+    ones (``benchmarks/base_policy.py`` uses the same cells). Demonstrator settings other
+    than the defaults make other demonstrations: their cell ends in ``-demonstrator``
+    and 8 hex digits of a hash of the settings (the default cells keep their names)."""
     name = f"{n_demos}demos-seed{seed}"
     if observation is not None and observation["obs"] != "state":
         name += f"-{observation['obs']}{observation['image_size']}-{observation['encoder']}"
+    if demonstrator != DemonstratorSettings():
+        facts = json.dumps(dataclasses.asdict(demonstrator), sort_keys=True)
+        name += f"-demonstrator{hashlib.sha256(facts.encode()).hexdigest()[:8]}"
     return pathlib.Path(cache) / task / name
 
 
 def demonstrations(task: str, n_demos: int, seed: int, cache: str | pathlib.Path, *,
                    progress: bool = True, encoder: pathlib.Path | None = None,
-                   image_size: int = 84) -> pathlib.Path:
-    """The dataset of ``n_demos`` demonstrations of ``task`` for ``seed``, collected once:
-    state observations, or with an ``encoder`` file the pixel features it gives."""
+                   image_size: int = 84,
+                   demonstrator: DemonstratorSettings = DemonstratorSettings()
+                   ) -> pathlib.Path:
+    """The dataset of ``n_demos`` demonstrations of ``task`` for ``seed`` by the scripted
+    demonstrator with ``demonstrator`` settings, collected once: state observations, or
+    with an ``encoder`` file the pixel features it gives."""
     module = load_encoder(encoder)
     observation = demos.observation_facts("state" if module is None else "pixels",
                                           image_size,
                                           None if module is None else module.fingerprint())
-    dataset = cache_cell(cache, task, n_demos, seed, observation) / "demos"
+    dataset = cache_cell(cache, task, n_demos, seed, observation, demonstrator) / "demos"
     if not dataset.is_dir():
         bar = _bar(n_demos, f"demos {task}", "demo", progress)
         demos.collect(task, episodes=n_demos, seed=seed, out=dataset,
                       progress=lambda successes, attempts: bar.update(successes - bar.n),
-                      image_size=image_size, encoder=module)
+                      image_size=image_size, encoder=module, settings=demonstrator)
         bar.close()
+    # A cell made before the demonstrator's defaults changed keeps its name: refuse it.
+    held = files.read_json(dataset / "metadata.json", what="a demonstration dataset's "
+                           "metadata").get("demonstrator") or {}
+    wanted = json.loads(json.dumps(dataclasses.asdict(demonstrator)))  # tuples as lists
+    if held != wanted:
+        differ = ", ".join(f"{name}={held.get(name)!r} (asked: {value!r})"
+                           for name, value in wanted.items() if held.get(name) != value)
+        raise ValueError(f"{dataset} was collected with the demonstrator's {differ}; use "
+                         "another base.cache")
     return dataset
 
 
@@ -109,15 +128,18 @@ PRETRAIN_STATE = "pretrain-state.pt"  # a cell's resumable pretraining, until ac
 
 def base_checkpoint(task: str, n_demos: int, cache: str | pathlib.Path, act: ACTConfig, *,
                     threads: int = 1, progress: bool = True,
-                    encoder: pathlib.Path | None = None, image_size: int = 84) -> pathlib.Path:
+                    encoder: pathlib.Path | None = None, image_size: int = 84,
+                    demonstrator: DemonstratorSettings = DemonstratorSettings()
+                    ) -> pathlib.Path:
     """An ACT base policy pretrained with ``act`` (its seed picks the cell and the
     demonstrations) on ``threads`` torch threads on ``demonstrations(...)``, once, and
     cached. A cached base made with other settings, another thread count or on a CPU with
     other instruction sets (``reshil.cpu_features``; the weights depend on both: matmul
-    rounding) is refused: its cell is keyed by task, demonstrations, seed and observations
-    only."""
+    rounding) is refused: its cell is keyed by task, demonstrations (their number and the
+    ``demonstrator`` settings), seed and observations only."""
     dataset = demonstrations(task, n_demos, act.seed, cache, progress=progress,
-                             encoder=encoder, image_size=image_size)
+                             encoder=encoder, image_size=image_size,
+                             demonstrator=demonstrator)
     path = dataset.parent / "act.pt"
     if path.is_file():
         made = base_policy.load_checkpoint(path, task=task)
@@ -160,7 +182,7 @@ def demo_dataset(config: TrainConfig, *, progress: bool = True) -> pathlib.Path:
     if not config.base.demos:
         return demonstrations(config.task, config.base.n_demos, config.seed, config.base.cache,
                               progress=progress, encoder=encoder_file(config, progress=progress),
-                              image_size=config.image_size)
+                              image_size=config.image_size, demonstrator=config.demonstrator)
     _, metadata = demos.load_dataset(config.base.demos)  # clear errors for what is not one
     if metadata["task"] != config.task:
         raise ValueError(f"base.demos={config.base.demos} holds {metadata['task']} "
@@ -182,6 +204,9 @@ def resolve_base(config: TrainConfig, *, progress: bool = True
     if config.base.checkpoint and config.act != ACTConfig():
         raise ValueError("act.* settings make a base policy, base.checkpoint gives one: set "
                          "one or the other")
+    if config.base.demos and config.demonstrator != DemonstratorSettings():
+        raise ValueError("demonstrator.* settings make demonstrations, base.demos gives them: "
+                         "set one or the other")
     if config.base.demos and not config.base.checkpoint:
         raise ValueError(f"base.demos={config.base.demos} needs the base policy trained on "
                          f"them: run `reshil pretrain --task {config.task} --demos "
@@ -193,7 +218,8 @@ def resolve_base(config: TrainConfig, *, progress: bool = True
     return base_checkpoint(config.task, config.base.n_demos, config.base.cache,
                            config.pretraining(), threads=config.base.pretrain_threads,
                            progress=progress, encoder=encoder_file(config, progress=progress),
-                           image_size=config.image_size), dataset
+                           image_size=config.image_size,
+                           demonstrator=config.demonstrator), dataset
 
 
 def demo_transitions(dataset: pathlib.Path, base: TensorDictBase) -> TensorDictBase:

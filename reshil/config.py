@@ -3,11 +3,13 @@ overrides.
 
 A run's settings are the run's own keys (task, seed, budget, who operates) and one section
 per component, each a frozen dataclass that the component takes whole: ``base`` (where the
-base policy comes from), ``act`` (how one is pretrained), ``networks``, ``learner`` (the
-updates, TD3's and SAC's alike), ``td3`` and ``sac`` (their own terms), ``replay`` (the
-paired buffers and n-step), ``shaping`` (``reshil.shaping``), ``collection``,
-``evaluation`` and ``sim_operator`` (the simulated operator's thresholds). On the command
-line a section's key is ``section.key=value``.
+base policy comes from), ``act`` (how one is pretrained), ``encoder`` (the frozen visual
+encoder of ``obs=pixels``), ``networks``, ``learner`` (the updates, TD3's and SAC's
+alike), ``td3`` and ``sac`` (their own terms), ``replay`` (the paired buffers and n-step),
+``shaping`` (``reshil.shaping``), ``collection``, ``evaluation``, ``sim_operator`` (the
+simulated operator's thresholds) and ``demonstrator`` (the scripted demonstrator's
+variability, in the demonstrations a made base policy learns from). On the command line a
+section's key is ``section.key=value``.
 
 The defaults are the paper's appendix table. What the paper leaves open (exploration
 noise, update-to-data ratio, network sizes, residual bound, when learning starts, how often
@@ -36,6 +38,7 @@ import typing
 from typing import Any, Iterator, Literal
 
 # Light on purpose (no torch): `reshil train RECIPE --help` and `--print-config` read it.
+from reshil_envs.demonstrator import DemonstratorSettings
 from reshil_envs.operator import OperatorSettings
 
 from reshil.settings import (ACTConfig, BaseConfig, CollectionConfig, EncoderConfig,
@@ -62,7 +65,7 @@ def paper_budget_minutes(task: str) -> float:
 
 
 SECTIONS = ("base", "act", "encoder", "networks", "learner", "td3", "sac", "replay", "shaping",
-            "collection", "evaluation", "sim_operator")
+            "collection", "evaluation", "sim_operator", "demonstrator")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +112,7 @@ class TrainConfig:
     collection: CollectionConfig = CollectionConfig()
     evaluation: EvaluationConfig = EvaluationConfig()
     sim_operator: OperatorSettings = OperatorSettings()
+    demonstrator: DemonstratorSettings = DemonstratorSettings()
 
     def __post_init__(self) -> None:
         for name in SECTIONS:

@@ -200,18 +200,20 @@ def load_dataset(path: str | pathlib.Path) -> tuple[TensorDictBase, dict]:
 
 def collect(task: str, *, episodes: int, seed: int, out: str | pathlib.Path,
             overwrite: bool = False, progress: Callable[[int, int], None] | None = None,
-            image_size: int = 84, encoder=None) -> tuple[pathlib.Path, dict]:
-    """Records ``episodes`` demonstrations of ``task`` and writes them to ``out``: with
-    state observations, or with an ``encoder`` (``reshil.encoder.ResNetEncoder``) the
-    pixel observations pixel training sees (proprioception and each camera's features at
-    ``image_size``)."""
+            image_size: int = 84, encoder=None,
+            settings=None) -> tuple[pathlib.Path, dict]:
+    """Records ``episodes`` demonstrations of ``task`` by the scripted demonstrator
+    (``settings``: its ``reshil_envs.DemonstratorSettings``, the defaults when None) and
+    writes them to ``out``: with state observations, or with an ``encoder``
+    (``reshil.encoder.ResNetEncoder``) the pixel observations pixel training sees
+    (proprioception and each camera's features at ``image_size``)."""
     from reshil import task_tools, tasks
 
     tasks.check_task_name(task)
     out = check_output(out, overwrite=overwrite)  # fail before spending the time
     obs = "state" if encoder is None else "pixels"
     run = task_tools.collect_demonstrations(task, episodes=episodes, seed=seed,
-                                            progress=progress, obs=obs,
+                                            settings=settings, progress=progress, obs=obs,
                                             image_size=image_size, encoder=encoder)
     data = build_dataset(run["arrays"])
     metadata = {

@@ -131,7 +131,11 @@ def test_demos_cli(dataset, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("field, value", [("speed_range", (1.0, 0.5)),
-                                          ("drift_correlation", 1.0)])
+                                          ("drift_correlation", 1.0), ("jitter", -0.1),
+                                          ("aim_error_m", float("nan")),
+                                          ("detour_m", (-0.01, 0.03)),
+                                          ("fine_motion_m", 0.0),
+                                          ("fine_motion_noise", 1.5)])
 def test_demonstrator_settings_validate_themselves(field, value):
     with pytest.raises(ValueError, match=field):
         DemonstratorSettings(**{field: value})

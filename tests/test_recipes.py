@@ -247,6 +247,39 @@ def test_a_made_base_is_pretrained_as_configured_and_cached(tmp_path):
     assert common.resolve_base(config, progress=False) == (path, dataset)  # found again
 
 
+def test_demonstrator_settings_make_demonstrations_of_their_own(tmp_path):
+    """``demonstrator.*`` keys reach the demonstrator; the demonstrations they make are
+    cached in a cell of their own, and the default cell keeps its name."""
+    import json
+
+    from reshil import demos
+    from reshil_recipes import common
+
+    default = TrainConfig.from_overrides([f"base.cache={tmp_path}", "base.n_demos=1",
+                                          "seed=5"])
+    jittery = default.with_values({"demonstrator.jitter": 0.12})
+    made = common.demo_dataset(default, progress=False)
+    other = common.demo_dataset(jittery, progress=False)
+    assert made == common.cache_cell(tmp_path, "peg_in_hole_easy", 1, 5) / "demos"
+    assert made.parent.name == "1demos-seed5"
+    assert other.parent.name.startswith("1demos-seed5-demonstrator")
+    (data, metadata), (other_data, other_metadata) = map(demos.load_dataset, (made, other))
+    assert metadata["demonstrator"]["jitter"] == 0.06
+    assert other_metadata["demonstrator"]["jitter"] == 0.12
+    assert not torch.equal(data["action"][:10], other_data["action"][:10])
+    assert common.demo_dataset(jittery, progress=False) == other  # found again
+    # a cell whose demonstrations were made with other settings is refused by name
+    meta_file = made / "metadata.json"
+    meta_file.write_text(json.dumps({**json.loads(meta_file.read_text()),
+                                     "demonstrator": other_metadata["demonstrator"]}))
+    with pytest.raises(ValueError, match=r"with the demonstrator's jitter=0.12 "
+                                         r"\(asked: 0.06\); use another base.cache"):
+        common.demo_dataset(default, progress=False)
+    # and demonstrator.* settings with given demonstrations are a contradiction
+    with pytest.raises(ValueError, match=r"demonstrator.\* settings make demonstrations"):
+        common.resolve_base(jittery.with_values({"base.demos": str(other)}), progress=False)
+
+
 def test_a_cached_base_s_stopped_pretraining_continues_when_asked_again(tmp_path,
                                                                        monkeypatch):
     import dataclasses
