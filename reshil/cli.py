@@ -155,8 +155,12 @@ def _cmd_demos_collect(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from reshil import demos
+    from reshil.config import TrainConfig
 
     demos.check_output(args.out, overwrite=args.overwrite)  # before any work or progress bar
+    # parsed and checked as train's demonstrator.* keys are
+    settings = TrainConfig.from_overrides(
+        [f"demonstrator.{item}" for item in args.demonstrator]).demonstrator
     encoder = None if args.obs == "state" else \
         _pixel_encoder(args.encoder, args.image_size, quiet=args.quiet)
     with tqdm(total=args.n, desc=f"demos {args.task}", unit="demo", disable=args.quiet,
@@ -168,7 +172,7 @@ def _cmd_demos_collect(args: argparse.Namespace) -> int:
         path, metadata = demos.collect(args.task, episodes=args.n, seed=args.seed,
                                        out=args.out, overwrite=args.overwrite,
                                        progress=progress, image_size=args.image_size,
-                                       encoder=encoder)
+                                       encoder=encoder, settings=settings)
     print(f"wrote {metadata['episodes']} demonstrations ({metadata['transitions']} "
           f"transitions, {metadata['attempts']} attempts) to {path}")
     return 0
@@ -600,6 +604,11 @@ def build_parser(help_recipe: str | None = None) -> argparse.ArgumentParser:
     collect_parser.add_argument("--encoder", default="default",
                                 help="--obs pixels: default (the project's encoder, made once "
                                      "under runs/encoder) or a ResNet weights file")
+    collect_parser.add_argument("--demonstrator", action="append", default=[],
+                                metavar="KEY=VALUE",
+                                help="one of the demonstrator's settings, repeatable: the "
+                                     "demonstrator.* keys of `reshil train --help` without "
+                                     "their section (e.g. --demonstrator jitter=0.1)")
     collect_parser.add_argument("--quiet", action="store_true", help="no progress bar")
     collect_parser.set_defaults(func=_cmd_demos_collect)
     record_parser = demos_commands.add_parser(

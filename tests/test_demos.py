@@ -128,6 +128,18 @@ def test_demos_cli(dataset, tmp_path, capsys):
         cli.main(["demos", "collect", "--task", "peg_in_hole_hard", "--n", "1",
                   "--out", str(out), "--quiet"])
     assert exit_info.value.code == 2 and "--overwrite" in capsys.readouterr().err
+    # the demonstrator's settings, as train's demonstrator.* keys
+    assert cli.main(["demos", "collect", "--task", "peg_in_hole_hard", "--n", "1",
+                     "--out", str(out), "--overwrite", "--quiet", "--demonstrator",
+                     "jitter=0.1", "--demonstrator", "speed_range=0.6,0.9"]) == 0
+    settings = json.loads((out / "metadata.json").read_text())["demonstrator"]
+    assert settings["jitter"] == 0.1 and settings["speed_range"] == [0.6, 0.9]
+    for item, said in [("jiter=0.1", "did you mean demonstrator.jitter"),
+                       ("jitter=-1", "demonstrator.jitter must be finite and >= 0")]:
+        with pytest.raises(SystemExit) as exit_info:
+            cli.main(["demos", "collect", "--task", "peg_in_hole_hard", "--n", "1",
+                      "--out", str(out), "--overwrite", "--quiet", "--demonstrator", item])
+        assert exit_info.value.code == 2 and said in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("field, value", [("speed_range", (1.0, 0.5)),
