@@ -57,7 +57,7 @@ class OperatorSettings:
     departure_m: float = setting(
         0.015, "takeover when progress gets this much worse than its best since release")
     stall_steps: int = setting(10, "takeover after this many steps without progress "
-                                    "(1.4 s at 7 Hz)")
+                                   "(1.4 s at 7 Hz)")
     stall_progress_m: float = setting(
         0.005, "the progress measure must shrink this much to count as progress")
     release_fraction: float = setting(

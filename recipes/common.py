@@ -17,13 +17,13 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, TransformedEnv
 
 import reshil
-from reshil_envs import DemonstratorSettings
 from reshil import base_policy, demos, files, keys, tasks
 from reshil.buffers import label_demonstrations
 from reshil.config import CONTROL_HZ, ACTConfig, TrainConfig
 from reshil.realtime import RealTimePacing
 from reshil.storing import STORED_KEYS
 from reshil.transforms import InterventionTransform, ResidualActionTransform, TransitionCounter
+from reshil_envs import DemonstratorSettings
 
 
 # ----------------------------------------------------------------- the visual encoder
