@@ -7,6 +7,7 @@ simulated minutes, one line per method, the ACT-20/100 levels dashed).
     python benchmarks/paper_tables.py --grid methods --tasks peg_in_hole_easy peg_in_hole_hard
     python benchmarks/paper_tables.py --grid methods --tables-only        # from what is there
     python benchmarks/paper_tables.py --grid methods --status             # what is left, CPU h
+    python benchmarks/paper_tables.py --rebuild results                   # every kept grid
 
 Each run writes its own folder, OUT/TASK/METHOD/seed-S (``reshil train``'s run folder:
 metrics.csv is the run's CSV; its output goes to OUT/logs/). A grid resumes: finished runs are
@@ -22,6 +23,10 @@ methods tables read it at 20. The "after 10 minutes" table reads the evaluation 
 minutes of the same runs. Key=value overrides after ``--`` go to every run, e.g.
 ``-- obs=pixels`` for the paper's camera observations; the tables say which mode their
 runs observed.
+
+A ``--keep`` folder also gets a ``grid.json`` saying which grid and tasks it holds (and the
+docs' copy of its figures, from ``--figures``), so that ``--rebuild ROOT`` rebuilds the
+tables and figures of every kept grid under ROOT, from the committed files alone.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ import argparse
 import concurrent.futures
 import dataclasses
 import functools
+import json
 import os
 import pathlib
 import statistics
@@ -786,6 +792,67 @@ def write_tables(out: pathlib.Path, grid: str, tasks: list[str], methods: list[s
     return text, [path for folder in folders for path in figures(data, tasks, methods, folder)]
 
 
+MANIFEST = "grid.json"  # in a kept results folder: the grid, tasks and docs figures it holds
+
+
+def write_manifest(results: pathlib.Path, grid: str, tasks: list[str], methods: list[str],
+                   seeds: list[int], figures: str | None) -> None:
+    """Records in ``results`` what ``--rebuild`` needs to rebuild its tables: a folder kept
+    over several grid processes (one task or seed at a time) holds the union of their
+    tasks, and keeps its docs figures folder unless a new one is given."""
+    path = results / MANIFEST
+    old = read_manifest(path) if path.is_file() else {}
+    if old and old["grid"] != grid:
+        raise ValueError(f"{results} holds the {old['grid']} grid's runs, not {grid}'s: "
+                         "give another --keep")
+    manifest = {"grid": grid, "tasks": _in_order(_TASKS, old.get("tasks", []), tasks),
+                "methods": _in_order(GRIDS[grid], old.get("methods", []), methods),
+                "seeds": sorted({*old.get("seeds", []), *seeds})}
+    if figures or old.get("figures"):
+        manifest["figures"] = figures or old["figures"]
+    results.mkdir(parents=True, exist_ok=True)
+    files.atomic_write_json(path, manifest)
+
+
+def _in_order(order, *lists: list[str]) -> list[str]:
+    """The union of ``lists``, in ``order`` first, then the rest as they came."""
+    union = dict.fromkeys(item for items in lists for item in items)
+    return [item for item in order if item in union] + [i for i in union if i not in order]
+
+
+def read_manifest(path: pathlib.Path) -> dict:
+    try:
+        manifest = json.loads(path.read_text())
+        grid, tasks, methods = manifest["grid"], manifest["tasks"], manifest["methods"]
+        seeds = [int(seed) for seed in manifest["seeds"]]
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise ValueError(f"{path}: not a grid manifest ({error!r})") from None
+    if grid not in GRIDS or not set(tasks) <= set(_TASKS) or not (tasks and methods and seeds):
+        raise ValueError(f"{path}: unknown grid or tasks, or none: {manifest}")
+    return manifest
+
+
+def rebuild(root: pathlib.Path) -> list[pathlib.Path]:
+    """The tables and figures of every kept grid under ``root`` (each folder with a
+    ``grid.json``), from their runs' kept files; a docs figures folder named in a
+    manifest is relative to ``root``'s parent, the repository. Returns what was written."""
+    manifests = sorted(root.glob(f"*/{MANIFEST}"))
+    if not manifests:
+        raise FileNotFoundError(f"no {MANIFEST} under {root}: nothing to rebuild")
+    written = []
+    for path in manifests:
+        manifest = read_manifest(path)
+        grid, tasks = manifest["grid"], manifest["tasks"]
+        budgets = {task: grid_budget(grid, task, []) for task in tasks}
+        figures = manifest.get("figures")
+        _, drawn = write_tables(
+            path.parent, grid, tasks, manifest["methods"], manifest["seeds"], budgets,
+            ablation=grid == "ablation" and manifest["methods"] == GRIDS["ablation"],
+            also_figures=root.resolve().parent / figures if figures else None)
+        written += [path.parent / f"tables-{grid}.md", *drawn]
+    return written
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     overrides = argv[argv.index("--") + 1:] if "--" in argv else []
@@ -816,8 +883,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--status", action="store_true",
                         help="say what the grid in OUT still has to run and its estimated "
                              "CPU minutes; run nothing")
+    parser.add_argument("--rebuild", metavar="ROOT", nargs="?", const="results",
+                        help="rebuild the tables and figures of every kept grid under ROOT "
+                             "(default: %(const)s): each folder with a grid.json, as --keep "
+                             "writes; run nothing")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    if args.rebuild is not None:
+        for path in rebuild(pathlib.Path(args.rebuild)):
+            print(f"rebuilt: {path}")
+        return 0
 
     methods = args.methods or GRIDS[args.grid]
     tasks = args.tasks or (["peg_in_hole_easy", "peg_in_hole_hard"] if args.grid == "methods"
@@ -830,6 +905,9 @@ def main(argv: list[str] | None = None) -> int:
         print(grid_status(runs, out, budgets))
         return 0
     if not args.tables_only:
+        if args.keep is not None:
+            write_manifest(pathlib.Path(args.keep), args.grid, tasks, methods, args.seeds,
+                           args.figures)
         start = time.perf_counter()
         chosen = any(item.split("=", 1)[0] in BUDGET_KEYS for item in overrides)
         defaults = [] if chosen or args.grid != "ablation" else \

@@ -461,3 +461,68 @@ def test_pixel_runs_from_two_checkouts_name_the_same_committed_encoder(tmp_path)
                                           [0, 1]) == (
         "pixels (84 px, encoder /home/me/results/resnet18.pth), "
         "pixels (84 px, encoder results/encoders/E/encoder.pt)")
+
+
+def test_a_kept_folder_s_manifest_holds_the_union_of_its_grid_processes(tmp_path):
+    results = tmp_path / "results" / "grid"
+    paper_tables.write_manifest(results, "methods", ["peg_in_hole_hard"], ["res_hil"], [2],
+                                "docs/images/curves")
+    paper_tables.write_manifest(results, "methods", ["peg_in_hole_easy"], ["act", "res_hil"],
+                                [0], None)
+    manifest = paper_tables.read_manifest(results / paper_tables.MANIFEST)
+    assert manifest == {"grid": "methods", "tasks": ["peg_in_hole_easy", "peg_in_hole_hard"],
+                        "methods": ["act", "res_hil"], "seeds": [0, 2],
+                        "figures": "docs/images/curves"}
+    with pytest.raises(ValueError, match="holds the methods grid's runs, not ablation's"):
+        paper_tables.write_manifest(results, "ablation", ["peg_in_hole_easy"], ["res_hil"],
+                                    [0], None)
+
+
+def test_rebuild_gives_every_kept_grid_the_tables_tables_only_gives(tmp_path):
+    easy, root = "peg_in_hole_easy", tmp_path / "results"
+    methods, ablation = root / "methods", root / "ablation"
+    _fixture_run(methods, easy, "res_hil", 0, [0.5] * 11)
+    _fixture_run(ablation, easy, "res_hil_no_bc", 1, [0.25] * 16, budget_minutes=30.0)
+    paper_tables.write_manifest(methods, "methods", [easy], paper_tables.GRIDS["methods"],
+                                [0, 1, 2], "docs/curves")
+    paper_tables.write_manifest(ablation, "ablation", [easy], paper_tables.GRIDS["ablation"],
+                                [0, 1, 2], None)
+    assert paper_tables.main(["--rebuild", str(root)]) == 0
+    rebuilt = (methods / "tables-methods.md").read_text()
+    assert "| Res-HIL | 50 (s0 50) [paper 100] |" in rebuilt
+    assert (tmp_path / "docs" / "curves" / f"{easy}-success_rate.png").is_file()
+    assert "w/o BC" in (ablation / "tables-ablation.md").read_text()
+    assert paper_tables.main(["--grid", "methods", "--tasks", easy, "--out", str(methods),
+                              "--tables-only"]) == 0
+    assert (methods / "tables-methods.md").read_text() == rebuilt
+
+
+def test_rebuild_names_a_broken_manifest_and_an_empty_root(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no grid.json under"):
+        paper_tables.rebuild(tmp_path)
+    (tmp_path / "grid").mkdir()
+    (tmp_path / "grid" / paper_tables.MANIFEST).write_text('{"grid": "methods"}')
+    with pytest.raises(ValueError, match=r"grid\.json: not a grid manifest"):
+        paper_tables.rebuild(tmp_path)
+    (tmp_path / "grid" / paper_tables.MANIFEST).write_text(
+        '{"grid": "methods", "tasks": ["peg_in_hole_medium"], "methods": ["act"], "seeds": [0]}')
+    with pytest.raises(ValueError, match="unknown grid or tasks"):
+        paper_tables.rebuild(tmp_path)
+
+
+def test_a_grid_with_keep_writes_the_manifest_rebuild_reads(tmp_path, monkeypatch):
+    easy, results = "peg_in_hole_easy", tmp_path / "results" / "kept"
+
+    def execute(argv, log):  # "trains" the run
+        _fixture_run(tmp_path / "runs", easy, "res_hil", 1, [0.5] * 11)
+        return {"returncode": 0, "wall_s": 0}
+
+    monkeypatch.setattr(paper_tables, "execute", execute)
+    assert paper_tables.main(["--grid", "methods", "--tasks", easy, "--methods", "res_hil",
+                              "--seeds", "1", "--out", str(tmp_path / "runs"), "--keep",
+                              str(results), "--workers", "1", "--quiet"]) == 0
+    assert paper_tables.read_manifest(results / paper_tables.MANIFEST) == {
+        "grid": "methods", "tasks": [easy], "methods": ["res_hil"], "seeds": [1]}
+    kept = (results / "tables-methods.md").read_text()
+    assert paper_tables.main(["--rebuild", str(tmp_path / "results")]) == 0
+    assert (results / "tables-methods.md").read_text() == kept
