@@ -191,7 +191,10 @@ def test_every_script_command_in_the_docs_is_valid(tmp_path):
             argv = [*argv, "--print-config"]
         else:
             assert (ROOT / argv[0]).is_file(), f"{where}: {line}: no {argv[0]}"
-            argv = [str(ROOT / argv[0]), *argv[1:], "--help"]
+            # --help goes before a "--" separator: after it, it would be a passed-on
+            # override and the script would run its job instead of printing its help
+            cut = argv.index("--") if "--" in argv else len(argv)
+            argv = [str(ROOT / argv[0]), *argv[1:cut], "--help"]
         done = _run([sys.executable, *argv], tmp_path, timeout=120)
         assert done.returncode == 0, f"{where}: {line}\n{done.stderr[-1500:]}"
         if argv[-1] == "--help":  # argparse stops at --help: the options must be in it
